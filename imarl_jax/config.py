@@ -1,0 +1,209 @@
+"""Configuration: YAML files validated into frozen, typed dataclasses.
+
+    config = load_config("configs/swarm_rl.yaml", overrides=["vracer.gamma=0.99"])
+
+Every key is checked before anything compiles; a bad one raises `ConfigError` with one line naming
+the key and what is allowed, and `cli_main` turns that into exit code 2 without a traceback.
+Sizes that shape the compiled program (widths, capacities, E, N, T, batch sizes) are plain fields;
+the numeric hyper-parameters that a sweep may vary are gathered by `train.HParams` as traced leaves.
+Where the paper, the Korali defaults and the authors' swarm script differ, the comment says which
+value is the default and why.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import sys
+from typing import Any, Callable, Mapping, Sequence
+
+import yaml
+
+import envs
+from envs.schema import ConfigError, build, spec, to_dict
+
+DEFAULT_CONFIG = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "configs",
+                              "quickstart.yaml")
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvConfig:
+    """`name` plus the environment's own validated options (flat: `env.num_fish`)."""
+    name: str = "swarm"
+    params: Any = None
+
+    def make(self) -> envs.Environment:
+        return envs.make_from_params(self.name, self.params)
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    total_steps: int = spec(5_000_000, low=1, doc="environment steps (time steps of one environment, all agents)")
+    num_envs: int = spec(1, low=1, doc="E parallel environments")
+    log_every: int = spec(50_000, low=1, doc="environment steps between metric lines")
+    checkpoint_every: int = spec(500_000, low=1, doc="environment steps between checkpoints")
+    seed: int = spec(0, low=0)
+    updates_per_step: float = spec(1.0, low=0.0, low_open=True,
+                                   doc="policy updates per environment step (paper: 1)")
+    keep_checkpoints: int = spec(3, low=1)
+    tensorboard: bool = spec(False)
+    progress: bool = spec(True, doc="show a progress bar")
+    eval_episodes: int = spec(2, low=0, doc="mean-policy episodes rolled out for the run's light export")
+
+
+@dataclasses.dataclass(frozen=True)
+class ReplayConfig:
+    capacity: int = spec(262_144, low=1, doc="time steps (all agents of a step are one entry)")
+    start_size: int = spec(131_072, low=1, doc="time steps before the first update (swarm script; Korali: = capacity)")
+    refresh_every: int = spec(500, low=1, doc="policy updates between full V-tbc refreshes (amortised O(capacity))")
+
+    def validate(self, prefix: str) -> None:
+        if self.start_size > self.capacity:
+            raise ConfigError(f"{prefix}.start_size: {self.start_size} is out of range; must be <= capacity ({self.capacity})")
+
+
+@dataclasses.dataclass(frozen=True)
+class VracerConfig:
+    gamma: float = spec(0.995, low=0.0, high=1.0)
+    batch_size: int = spec(128, low=1, doc="minibatch in time steps; every agent of each (paper: 128; Korali: 256)")
+    cutoff: float = spec(4.0, low=1.0, low_open=True, doc="c0 of ReF-ER (paper/Korali: 4; swarm script: 5)")
+    target_off_policy: float = spec(0.1, low=0.0, high=1.0, doc="D of ReF-ER")
+    beta: float = spec(0.3, low=0.0, high=1.0, doc="initial beta of ReF-ER")
+    annealing: float = spec(0.0, low=0.0, doc="A: eta_k = eta0/(1+A k), c_k = c0/(1+A k) (paper: 0; swarm script: 5e-8)")
+    learning_rate: float = spec(1e-4, low=0.0, low_open=True)
+    adam_b1: float = spec(0.9, low=0.0, high=1.0)
+    adam_b2: float = spec(0.999, low=0.0, high=1.0)
+    adam_eps: float = spec(1e-8, low=0.0, low_open=True)
+    distribution: str = spec("clipped_normal", choices=("clipped_normal", "normal", "squashed_normal"))
+    initial_std: float = spec(0.5, low=0.0, low_open=True,
+                              doc="sigma0 as a fraction of the action half-range (swarm: 2 degrees = half of 4)")
+    log_rho_clip: float = spec(7.0, low=0.0, low_open=True)
+
+
+@dataclasses.dataclass(frozen=True)
+class NetworkConfig:
+    policy_width: int = spec(128, low=1)
+    policy_depth: int = spec(2, low=1)
+    reward_width: int = spec(64, low=1)
+    reward_depth: int = spec(2, low=1)
+    output_scale: float = spec(0.001, low=0.0, doc="output-layer weights are scaled by this at initialisation")
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    env: EnvConfig = dataclasses.field(default_factory=EnvConfig)
+    train: TrainConfig = dataclasses.field(default_factory=TrainConfig)
+    replay: ReplayConfig = dataclasses.field(default_factory=ReplayConfig)
+    vracer: VracerConfig = dataclasses.field(default_factory=VracerConfig)
+    networks: NetworkConfig = dataclasses.field(default_factory=NetworkConfig)
+
+    def validate(self, prefix: str) -> None:
+        if self.train.log_every < self.train.num_envs:
+            raise ConfigError(f"train.log_every: {self.train.log_every} must be >= train.num_envs ({self.train.num_envs})")
+
+
+# ----------------------------------------------------------------------------- building
+
+
+def _build_env(data: Any) -> EnvConfig:
+    if data is None:
+        data = {}
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"env: expected a mapping with a name and options, got {data!r}")
+    data = dict(data)
+    name = data.pop("name", "swarm")
+    if not isinstance(name, str):
+        raise ConfigError(f"env.name: expected a string, got {name!r}")
+    params = build(envs.params_class(name), data, prefix="env")
+    return EnvConfig(name=name, params=params)
+
+
+def from_dict(data: Mapping[str, Any] | None) -> Config:
+    data = dict(data or {})
+    if not all(isinstance(k, str) for k in data):
+        raise ConfigError(f"config: section names must be strings, got {list(data)}")
+    env = _build_env(data.pop("env", None))
+    config = build(Config, {**data, "env": env})
+    return config
+
+
+def to_plain(config: Config) -> dict[str, Any]:
+    out = to_dict(config)
+    out["env"] = {"name": config.env.name, **to_dict(config.env.params)}
+    return out
+
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """`section.key=value` -> (["section", "key"], value parsed as YAML)."""
+    if "=" not in text:
+        raise ConfigError(f"--set {text}: expected section.key=value")
+    path, raw = text.split("=", 1)
+    keys = path.strip().split(".")
+    if not all(keys):
+        raise ConfigError(f"--set {text}: expected section.key=value")
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else ""
+    except yaml.YAMLError:
+        value = raw
+    if isinstance(value, str):
+        try:  # YAML 1.1 reads 1e-4 as a string
+            value = float(value)
+        except ValueError:
+            pass
+    return keys, value
+
+
+def apply_overrides(data: dict[str, Any], overrides: Sequence[str]) -> dict[str, Any]:
+    data = {k: (dict(v) if isinstance(v, Mapping) else v) for k, v in data.items()}
+    for text in overrides:
+        keys, value = parse_override(text)
+        node = data
+        for i, key in enumerate(keys[:-1]):
+            child = node.get(key)
+            if child is None:
+                child = {}
+            elif not isinstance(child, Mapping):
+                raise ConfigError(f"--set {text}: {'.'.join(keys[:i + 1])} is not a section")
+            node[key] = dict(child)
+            node = node[key]
+        node[keys[-1]] = value
+    return data
+
+
+def read_yaml(path: str) -> dict[str, Any]:
+    if not os.path.exists(path):
+        raise ConfigError(f"{path}: config file not found")
+    try:
+        with open(path) as f:
+            data = yaml.safe_load(f)
+    except yaml.YAMLError as e:
+        line = getattr(getattr(e, "problem_mark", None), "line", None)
+        where = f" (line {line + 1})" if line is not None else ""
+        raise ConfigError(f"{path}: not valid YAML{where}") from None
+    if data is None:
+        return {}
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"{path}: expected a mapping of sections at the top level")
+    return dict(data)
+
+
+def load_config(path: str | None = None, overrides: Sequence[str] = ()) -> Config:
+    data = read_yaml(path or DEFAULT_CONFIG)
+    return from_dict(apply_overrides(data, overrides))
+
+
+def save_config(config: Config, path: str) -> None:
+    with open(path, "w") as f:
+        yaml.safe_dump(to_plain(config), f, sort_keys=False)
+
+
+def cli_main(main: Callable[[Sequence[str] | None], Any]) -> Callable[[Sequence[str] | None], Any]:
+    """Wrap a CLI entry point: `ConfigError` becomes one line on stderr and exit code 2."""
+    def wrapped(argv: Sequence[str] | None = None) -> Any:
+        try:
+            return main(argv)
+        except ConfigError as e:
+            print(f"error: {e}", file=sys.stderr)
+            raise SystemExit(2) from None
+    wrapped.__doc__ = main.__doc__
+    return wrapped

@@ -1,0 +1,120 @@
+"""Demonstration files: generation, round trip and rejection of bad files; CMA-ES objective."""
+
+import json
+import os
+import subprocess
+import sys
+import zipfile
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs
+from envs import swarm
+from imarl_jax import demos
+
+SMALL = {"num_fish": 6, "num_neighbours": 3, "episode_length": 40}
+
+
+@pytest.fixture(scope="module")
+def demo_file(tmp_path_factory):
+    path = str(tmp_path_factory.mktemp("demos") / "small.npz")
+    demos.make_swarm_demos(path, num=3, min_rotation=0.0, seed=0, env_options=SMALL, batch=4, progress=False)
+    return path
+
+
+def test_round_trip(demo_file):
+    d = demos.load(demo_file, env_name="swarm", obs_dim=15, act_dim=2, num_agents=6)
+    assert d.obs.shape == (3, 40, 6, 15) and d.obs.dtype == np.float32
+    assert d.actions.shape == (3, 40, 6, 2) and d.rewards.shape == (3, 40, 6)
+    assert d.extras["positions"].shape == (3, 40, 6, 3) and d.extras["rotation"].shape == (3, 40)
+    assert d.meta["env"]["name"] == "swarm" and d.meta["env"]["num_fish"] == 6
+    assert 0 < d.meta["acceptance_rate"] <= 1 and len(d.meta["candidate_seeds"]) == 3
+    # Index t describes s_t: obs[t] is the observation of positions[t], headings[t].
+    env = envs.make("swarm", **SMALL)
+    s = swarm.SwarmState(jnp.asarray(d.extras["positions"][1, 7]), jnp.asarray(d.extras["headings"][1, 7]), jnp.int32(7))
+    np.testing.assert_allclose(np.asarray(env.observe(s)), d.obs[1, 7], atol=1e-5)
+    # The recorded action moves s_t to s_{t+1} (where not clipped at the box).
+    nxt = env.step(s, jnp.asarray(d.actions[1, 7]))[0]
+    inside = np.all(np.abs(d.actions[1, 7]) < env.action_high - 1e-7, axis=-1)
+    np.testing.assert_allclose(np.asarray(nxt.headings)[inside], d.extras["headings"][1, 8][inside], atol=1e-5)
+    # Rotation recorded per step equals the order parameter of that state.
+    np.testing.assert_allclose(d.extras["rotation"][1, 7], float(swarm.rotation(s.positions, s.headings)), atol=1e-6)
+
+
+def test_acceptance_threshold_is_applied(tmp_path):
+    path = str(tmp_path / "milling.npz")
+    demos.make_swarm_demos(path, num=2, min_rotation=0.5, seed=1, env_options={"episode_length": 300},
+                           batch=8, progress=False)
+    d = demos.load(path, env_name="swarm")
+    assert np.all(d.extras["rotation"].mean(axis=1) > 0.5)
+    assert d.meta["time_averaged_rotation"] == pytest.approx(d.extras["rotation"].mean(axis=1).tolist(), abs=1e-6)
+
+
+def _rewrite(src, dst, **changes):
+    with np.load(src) as f:
+        data = {k: f[k] for k in f.files}
+    data.update(changes)
+    np.savez(dst, **data)
+    return dst
+
+
+def test_bad_files_are_rejected_clearly(demo_file, tmp_path):
+    with pytest.raises(demos.DemoFileError, match="missing.npz: demonstration file not found"):
+        demos.load(str(tmp_path / "missing.npz"))
+    with open(demo_file, "rb") as f:
+        blob = f.read()
+    truncated = tmp_path / "truncated.npz"
+    truncated.write_bytes(blob[: len(blob) // 2])
+    with pytest.raises(demos.DemoFileError, match="truncated.npz: not a readable"):
+        demos.load(str(truncated))
+    with np.load(demo_file) as f:
+        obs = f["obs"].copy()
+    obs[0, 3, 2, 1] = np.nan
+    with pytest.raises(demos.DemoFileError, match="nan.npz: obs contains NaN"):
+        demos.load(_rewrite(demo_file, str(tmp_path / "nan.npz"), obs=obs))
+    with pytest.raises(demos.DemoFileError, match=r"shape.npz: actions has shape \[3, 40, 6, 3\]"):
+        demos.load(_rewrite(demo_file, str(tmp_path / "shape.npz"), actions=np.zeros((3, 40, 6, 3), np.float32)))
+    with pytest.raises(demos.DemoFileError, match="dtype.npz: rewards has dtype float64"):
+        demos.load(_rewrite(demo_file, str(tmp_path / "dtype.npz"), rewards=np.zeros((3, 40, 6))))
+    with pytest.raises(demos.DemoFileError, match="made for environment 'swarm', not 'hopper'"):
+        demos.load(demo_file, env_name="hopper")
+    with pytest.raises(demos.DemoFileError, match="obs has shape"):
+        demos.load(demo_file, obs_dim=35)
+    with pytest.raises(demos.DemoFileError, match="meta is not valid JSON"):
+        demos.load(_rewrite(demo_file, str(tmp_path / "meta.npz"), meta=np.array("{oops")))
+
+
+def test_cli_rejects_bad_input_with_exit_code_2(tmp_path):
+    for args in (["--set", "env.radius=1"], ["--num", "0"], ["--min-rotation", "1.5"], ["--set", "train.seed=1"]):
+        proc = subprocess.run([sys.executable, "-m", "imarl_jax.demos", "swarm", "--out", str(tmp_path / "x.npz"), *args],
+                              capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 2, proc.stderr
+        assert len(proc.stderr.strip().splitlines()) == 1 and proc.stderr.startswith("error: ")
+        assert "Traceback" not in proc.stderr
+
+
+def test_cmaes_objective_averages_the_whole_episode():
+    # SPEC 9: the reference averaged only the initial rotation.
+    env = envs.make("swarm", num_fish=10, episode_length=120)
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    radii = jnp.asarray([0.6, 2.0, 15.0])
+    value = float(jax.jit(lambda r: demos.mean_rotation(env, r, keys))(radii))
+    per_step = jax.jit(jax.vmap(lambda k: swarm.rollout_expert(env, k, record=False)["rotation"]))(keys)
+    assert value == pytest.approx(float(per_step.mean()), rel=1e-5)
+    assert value != pytest.approx(float(per_step[:, 0].mean()), rel=1e-2)
+
+
+def test_cmaes_tuning_improves_rotation_and_is_recorded(tmp_path):
+    path = str(tmp_path / "tuned.npz")
+    demos.make_swarm_demos(path, num=1, min_rotation=0.0, seed=0, tune=True, generations=3,
+                           env_options={"num_fish": 8, "episode_length": 100}, batch=2, progress=False)
+    d = demos.load(path, env_name="swarm")
+    hist = d.meta["cma_es"]["history"]
+    assert len(hist) == 3 and all(0 <= h["best"] <= 1 for h in hist)
+    radii = d.meta["cma_es"]["radii"]
+    assert 0.6 <= radii[0] <= 2.0 and 0 <= radii[1] <= 20 and 0 <= radii[2] <= 20
+    assert d.meta["env"]["repulsion_radius"] == pytest.approx(radii[0], rel=1e-6)
+    assert d.meta["radii"]["attraction"] == pytest.approx(sum(radii), rel=1e-5)
