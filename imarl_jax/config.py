@@ -98,6 +98,10 @@ class Config:
     networks: NetworkConfig = dataclasses.field(default_factory=NetworkConfig)
 
     def validate(self, prefix: str) -> None:
+        usable = (self.replay.capacity // self.train.num_envs) * self.train.num_envs
+        if self.replay.start_size > usable:
+            raise ConfigError(f"replay.start_size: {self.replay.start_size} is out of range; must be <= "
+                              f"{usable} (capacity rounded down to a multiple of train.num_envs)")
         if self.train.log_every < self.train.num_envs:
             raise ConfigError(f"train.log_every: {self.train.log_every} must be >= train.num_envs ({self.train.num_envs})")
 

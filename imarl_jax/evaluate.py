@@ -1,0 +1,94 @@
+"""Roll out a trained policy's mean action and summarise the environment return.
+
+    python -m imarl_jax.evaluate --run runs/NAME [--seed i] [--episodes K]
+
+Prints one JSON object: mean and spread of the environment return over K episodes and, on the
+swarm, the time-averaged rotation and polarization of each episode.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from imarl_jax import distributions
+from imarl_jax.config import cli_main
+
+
+def rollout_mean_policy(trainer, params, scaler, key: jax.Array, num_episodes: int, record: bool = False):
+    """K episodes in parallel with the policy mean; returns per-step arrays [K, T, ...]."""
+    env = trainer.env
+
+    def episode(k):
+        k_reset, k_run = jax.random.split(k)
+        state, obs = env.reset(k_reset)
+
+        def step(carry, kk):
+            state, obs = carry
+            _, mean, _ = trainer.network.apply(params, scaler.apply(obs))
+            action = distributions.mode(trainer.policy.kind, mean, trainer.policy.low, trainer.policy.high)
+            new, new_obs, reward, terminated, truncated, info = env.step(state, action, kk)
+            out = {"reward": reward, "done": jnp.any(terminated | truncated), **info}
+            if record:
+                out.update(obs=obs, action=action, positions=getattr(state, "positions", obs),
+                           headings=getattr(state, "headings", obs))
+            return (new, new_obs), out
+
+        _, traj = jax.lax.scan(step, (state, obs), jax.random.split(k_run, env.episode_length))
+        return traj
+
+    return jax.jit(jax.vmap(episode))(jax.random.split(key, num_episodes))
+
+
+def summarise(traj: dict) -> dict:
+    reward = np.asarray(traj["reward"])                     # [K, T, N]
+    done = np.asarray(traj["done"])                         # [K, T]
+    # Steps after a termination do not count (an episode ends at its first done).
+    alive = np.cumsum(done, axis=1) - done == 0
+    returns = (reward.mean(axis=-1) * alive).sum(axis=1)
+    out = {"episodes": int(reward.shape[0]), "return_mean": float(returns.mean()),
+           "return_std": float(returns.std()), "returns": returns.tolist(),
+           "length_mean": float(alive.sum(axis=1).mean())}
+    for key in ("rotation", "polarization"):
+        if key in traj:
+            per_episode = (np.asarray(traj[key]) * alive).sum(axis=1) / alive.sum(axis=1)
+            out[key] = per_episode.tolist()
+            out[f"{key}_mean"] = float(per_episode.mean())
+    return out
+
+
+def evaluate_run(run_dir: str, seed_index: int = 0, episodes: int = 10, key: int = 12345) -> dict:
+    from imarl_jax import checkpoint, train
+
+    config, state, seeds = checkpoint.restore(run_dir)
+    if not 0 <= seed_index < len(seeds):
+        from envs.schema import ConfigError
+        raise ConfigError(f"--seed: {seed_index} is out of range; the run has seeds 0..{len(seeds) - 1}")
+    trainer = train.make_train(config)
+    pick = lambda x: x[seed_index]  # noqa: E731
+    params = jax.tree_util.tree_map(pick, state.policy_params)
+    scaler = jax.tree_util.tree_map(pick, state.scaler)
+    traj = rollout_mean_policy(trainer, params, scaler, jax.random.PRNGKey(key), episodes)
+    out = {"run": run_dir, "seed": seeds[seed_index], "env_steps": int(np.asarray(state.env_steps)[seed_index])}
+    out.update(summarise(jax.device_get(traj)))
+    return out
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m imarl_jax.evaluate", description=__doc__.split("\n")[0])
+    parser.add_argument("--run", required=True)
+    parser.add_argument("--seed", type=int, default=0, help="index of the seed within the run")
+    parser.add_argument("--episodes", type=int, default=10)
+    args = parser.parse_args(argv)
+    print(json.dumps(evaluate_run(args.run, args.seed, args.episodes)))
+
+
+main = cli_main(main)
+
+if __name__ == "__main__":
+    main()

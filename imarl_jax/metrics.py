@@ -1,0 +1,74 @@
+"""Metric lines (JSONL, optional TensorBoard) and the progress bar of a run."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+
+import numpy as np
+
+
+def _clean(x):
+    x = float(x)
+    return None if (math.isnan(x) or math.isinf(x)) else x
+
+
+class MetricsLogger:
+    """Appends one JSON object per seed per log interval to `run_dir/metrics.jsonl`."""
+
+    def __init__(self, run_dir: str, seeds, tensorboard: bool = False):
+        self.path = os.path.join(run_dir, "metrics.jsonl")
+        self.seeds = list(seeds)
+        self.file = open(self.path, "a")
+        self.writers = None
+        if tensorboard:
+            from envs.schema import ConfigError
+            try:
+                from tensorboardX import SummaryWriter
+            except ImportError:
+                raise ConfigError("train.tensorboard: needs tensorboardX (pip install -e '.[tensorboard]')") from None
+            self.writers = [SummaryWriter(os.path.join(run_dir, "tensorboard", f"seed_{s}")) for s in self.seeds]
+
+    def log(self, chunk_metrics: dict, wall_time: float) -> list[dict]:
+        rows = []
+        for i, seed in enumerate(self.seeds):
+            row = {"seed": seed}
+            for key, value in chunk_metrics.items():
+                v = np.asarray(value)[i]
+                row[key] = int(v) if np.issubdtype(v.dtype, np.integer) else _clean(v)
+            row["wall_time"] = round(wall_time, 3)
+            rows.append(row)
+            self.file.write(json.dumps(row) + "\n")
+            if self.writers:
+                for key, value in row.items():
+                    if key not in ("seed", "env_steps") and value is not None:
+                        self.writers[i].add_scalar(key, value, row["env_steps"])
+        self.file.flush()
+        return rows
+
+    def close(self) -> None:
+        self.file.close()
+        for w in self.writers or []:
+            w.close()
+
+
+def read(run_dir: str) -> list[dict]:
+    with open(os.path.join(run_dir, "metrics.jsonl")) as f:
+        return [json.loads(line) for line in f if line.strip()]
+
+
+def progress_bar(total: int, initial: int, enabled: bool):
+    from tqdm.auto import tqdm
+    return tqdm(total=total, initial=initial, unit="step", unit_scale=True, disable=not enabled,
+                dynamic_ncols=True, desc="env steps")
+
+
+def postfix(rows: list[dict]) -> dict:
+    """The latest return (and rotation on the swarm), averaged over seeds, for the progress bar."""
+    out = {}
+    for key, label in (("episode_return", "return"), ("rotation", "rotation")):
+        values = [r[key] for r in rows if r.get(key) is not None]
+        if values:
+            out[label] = f"{np.mean(values):.3g}"
+    return out

@@ -1,0 +1,62 @@
+"""The policy-value network of V-RACER and the bounded reward network of GCL (SPEC 3 and 5).
+
+Both are small softplus MLPs applied independently to every agent (the leading axes are batch).
+Output layers start with weights scaled by `output_scale` (x 0.001), so the initial policy is
+the box centre with std ~ sigma0, the initial value is ~0 and the initial reward is ~0.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+
+def _scaled_init(scale: float):
+    base = nn.initializers.lecun_normal()
+    return lambda key, shape, dtype=jnp.float32: scale * base(key, shape, dtype)
+
+
+class MLP(nn.Module):
+    widths: Sequence[int]
+
+    @nn.compact
+    def __call__(self, x):
+        for width in self.widths:
+            x = nn.softplus(nn.Dense(width)(x))
+        return x
+
+
+class PolicyValue(nn.Module):
+    """obs [..., D] -> (value [...], mean [..., A], std [..., A])."""
+    act_dim: int
+    action_low: float
+    action_high: float
+    initial_std: float  # sigma0 in action units
+    widths: Sequence[int] = (128, 128)
+    output_scale: float = 1e-3
+
+    @nn.compact
+    def __call__(self, obs):
+        h = MLP(self.widths)(obs)
+        out = nn.Dense(1 + 2 * self.act_dim, kernel_init=_scaled_init(self.output_scale))(h)
+        value = out[..., 0]
+        mean = out[..., 1:1 + self.act_dim] + 0.5 * (self.action_low + self.action_high)
+        x = out[..., 1 + self.act_dim:]
+        # 2 sigma0 * 0.5 (x + sqrt(1 + x^2)) is sigma0 at x = 0, positive and ~linear for large x.
+        std = 2 * self.initial_std * 0.5 * (x + jnp.sqrt(1 + x * x))
+        return value, mean, std
+
+
+class Reward(nn.Module):
+    """features [..., D] -> reward in (-0.5, 0.5): sigmoid(x) - 0.5, ~0 at initialisation."""
+    widths: Sequence[int] = (64, 64)
+    output_scale: float = 1e-3
+
+    @nn.compact
+    def __call__(self, x):
+        h = MLP(self.widths)(x)
+        out = nn.Dense(1, kernel_init=_scaled_init(self.output_scale))(h)[..., 0]
+        return jax.nn.sigmoid(out) - 0.5

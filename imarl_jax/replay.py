@@ -1,0 +1,227 @@
+"""Replay memory of time steps with all agents, and its V-tbc (Retrace) targets (SPEC 3 and 4).
+
+Layout `[rows, E, N, ...]` with rows = capacity // E: row r holds one time step of every
+environment, so an environment's steps are contiguous along axis 0 and "the next step" of an
+entry is the next row (modulo the ring). Insertion writes one row at `cursor`; nothing is rolled.
+
+Per-update work (sampling, write-back, the far-policy count) is O(minibatch). The O(capacity)
+operations, the V-tbc refresh by a reverse associative scan and the one-off state rescaling, are
+called at amortised intervals by the training loop.
+
+Truncated episodes need V(s_final) of their real final state: those states live in a small ring
+per environment (`final_obs`, at most rows // T + 2 truncated episodes fit in replay), linked from
+the truncated row by `final_slot`.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+
+@struct.dataclass
+class ReplayMemory:
+    obs: jax.Array          # [R, E, N, D] (rescaled once the scaler is fitted)
+    action: jax.Array       # [R, E, N, A]
+    mu_mean: jax.Array      # [R, E, N, A] behaviour policy
+    mu_std: jax.Array
+    pi_mean: jax.Array      # [R, E, N, A] policy at the entry's last visit
+    pi_std: jax.Array
+    reward: jax.Array       # [R, E, N]
+    value: jax.Array        # [R, E, N] V(s_t) at the last visit
+    vtbc: jax.Array         # [R, E, N] V-tbc target
+    rho: jax.Array          # [R, E, N] importance weight at the last visit
+    far: jax.Array          # [R, E, N] bool: far-policy at the last visit
+    terminated: jax.Array   # [R, E] bool: s_{t+1} is terminal
+    truncated: jax.Array    # [R, E] bool: the episode was cut after this step
+    final_slot: jax.Array   # [R, E] int32: slot of s_final in final_obs (truncated rows)
+    final_obs: jax.Array    # [F, E, N, D]
+    final_value: jax.Array  # [F, E, N]
+    final_cursor: jax.Array  # [E] int32
+    cursor: jax.Array       # int32: next row to write
+    size: jax.Array         # int32: filled rows
+    far_count: jax.Array    # int32: far-policy (t, agent) samples in replay
+
+    @property
+    def rows(self) -> int:
+        return self.obs.shape[0]
+
+    @property
+    def num_envs(self) -> int:
+        return self.obs.shape[1]
+
+    @property
+    def num_agents(self) -> int:
+        return self.obs.shape[2]
+
+    def num_samples(self) -> jax.Array:
+        """(t, agent) samples in replay."""
+        return self.size * self.num_envs * self.num_agents
+
+    def off_policy_fraction(self) -> jax.Array:
+        return self.far_count / jnp.maximum(self.num_samples(), 1)
+
+
+@struct.dataclass
+class Batch:
+    """B sampled time steps with all N agents; `rows`/`envs` locate them for the write-back."""
+    rows: jax.Array       # [B]
+    envs: jax.Array       # [B]
+    obs: jax.Array        # [B, N, D]
+    action: jax.Array     # [B, N, A]
+    mu_mean: jax.Array
+    mu_std: jax.Array
+    reward: jax.Array     # [B, N]
+    next_vtbc: jax.Array  # [B, N] V-tbc of s_{t+1} (0 if terminal, V(s_final) if truncated)
+
+
+def init(capacity: int, num_envs: int, num_agents: int, obs_dim: int, act_dim: int,
+         episode_length: int) -> ReplayMemory:
+    rows = capacity // num_envs
+    if rows < 2:
+        raise ValueError("replay capacity must hold at least two time steps per environment")
+    finals = rows // episode_length + 2
+    f32 = jnp.float32
+    shape, ashape, sshape = (rows, num_envs, num_agents), (rows, num_envs, num_agents, act_dim), (rows, num_envs)
+    return ReplayMemory(
+        obs=jnp.zeros(shape + (obs_dim,), f32), action=jnp.zeros(ashape, f32),
+        mu_mean=jnp.zeros(ashape, f32), mu_std=jnp.ones(ashape, f32),
+        pi_mean=jnp.zeros(ashape, f32), pi_std=jnp.ones(ashape, f32),
+        reward=jnp.zeros(shape, f32), value=jnp.zeros(shape, f32), vtbc=jnp.zeros(shape, f32),
+        rho=jnp.ones(shape, f32), far=jnp.zeros(shape, bool),
+        terminated=jnp.zeros(sshape, bool), truncated=jnp.zeros(sshape, bool),
+        final_slot=jnp.zeros(sshape, jnp.int32),
+        final_obs=jnp.zeros((finals, num_envs, num_agents, obs_dim), f32),
+        final_value=jnp.zeros((finals, num_envs, num_agents), f32),
+        final_cursor=jnp.zeros((num_envs,), jnp.int32),
+        cursor=jnp.int32(0), size=jnp.int32(0), far_count=jnp.int32(0))
+
+
+def insert(mem: ReplayMemory, obs, action, mu_mean, mu_std, reward, value, terminated, truncated,
+           final_obs, final_value) -> ReplayMemory:
+    """Write one time step of every environment ([E, N, ...]; terminated/truncated [E])."""
+    row = mem.cursor
+    env_index = jnp.arange(mem.num_envs)
+    slot = mem.final_cursor
+    keep = lambda new, old: jnp.where(truncated.reshape((-1,) + (1,) * (new.ndim - 1)), new, old)  # noqa: E731
+    final_obs_all = mem.final_obs.at[slot, env_index].set(keep(final_obs, mem.final_obs[slot, env_index]))
+    final_value_all = mem.final_value.at[slot, env_index].set(keep(final_value, mem.final_value[slot, env_index]))
+    finals = mem.final_obs.shape[0]
+    return mem.replace(
+        obs=mem.obs.at[row].set(obs), action=mem.action.at[row].set(action),
+        mu_mean=mem.mu_mean.at[row].set(mu_mean), mu_std=mem.mu_std.at[row].set(mu_std),
+        pi_mean=mem.pi_mean.at[row].set(mu_mean), pi_std=mem.pi_std.at[row].set(mu_std),
+        reward=mem.reward.at[row].set(reward), value=mem.value.at[row].set(value),
+        vtbc=mem.vtbc.at[row].set(value), rho=mem.rho.at[row].set(jnp.ones_like(value)),
+        far=mem.far.at[row].set(jnp.zeros_like(value, bool)),
+        terminated=mem.terminated.at[row].set(terminated), truncated=mem.truncated.at[row].set(truncated),
+        final_slot=mem.final_slot.at[row].set(slot),
+        final_obs=final_obs_all, final_value=final_value_all,
+        final_cursor=jnp.where(truncated, (slot + 1) % finals, slot),
+        cursor=(row + 1) % mem.rows, size=jnp.minimum(mem.size + 1, mem.rows),
+        # The overwritten row's far samples leave the count (new entries are on-policy).
+        far_count=mem.far_count - jnp.sum(mem.far[row]).astype(jnp.int32))
+
+
+def _next_vtbc(mem: ReplayMemory, rows: jax.Array, envs: jax.Array) -> jax.Array:
+    """V-tbc of s_{t+1} for entries (rows, envs): 0 after a terminal step, V(s_final) after a
+    truncation, and the entry's own value for the newest row (its successor is not stored yet)."""
+    newest = rows == (mem.cursor - 1) % mem.rows
+    following = mem.vtbc[(rows + 1) % mem.rows, envs]
+    final = mem.final_value[mem.final_slot[rows, envs], envs]
+    own = mem.value[rows, envs]
+    value = jnp.where(newest[..., None], own, following)
+    value = jnp.where(mem.truncated[rows, envs][..., None], final, value)
+    return jnp.where(mem.terminated[rows, envs][..., None], 0.0, value)
+
+
+def sample(mem: ReplayMemory, key: jax.Array, batch_size: int) -> Batch:
+    """Uniform over stored (time step, environment) pairs, every agent of each ("tuple" sampling).
+    randint's upper bound is exclusive, so the last row and the last environment are reachable."""
+    k_row, k_env = jax.random.split(key)
+    rows = jax.random.randint(k_row, (batch_size,), 0, jnp.maximum(mem.size, 1))
+    envs = jax.random.randint(k_env, (batch_size,), 0, mem.num_envs)
+    return Batch(rows=rows, envs=envs, obs=mem.obs[rows, envs], action=mem.action[rows, envs],
+                 mu_mean=mem.mu_mean[rows, envs], mu_std=mem.mu_std[rows, envs],
+                 reward=mem.reward[rows, envs], next_vtbc=_next_vtbc(mem, rows, envs))
+
+
+def _last_occurrence(rows: jax.Array, envs: jax.Array, num_envs: int) -> jax.Array:
+    """[B] bool: this sample is the last one in the minibatch with its (row, env). O(B^2), so that
+    duplicate indices write once and count once (scatter order of duplicates is unspecified)."""
+    flat = rows * num_envs + envs
+    later = jnp.triu(flat[:, None] == flat[None, :], k=1)
+    return ~jnp.any(later, axis=1)
+
+
+def write_back(mem: ReplayMemory, batch: Batch, value, vtbc, rho, far, pi_mean, pi_std) -> ReplayMemory:
+    """Store what the update learned about the sampled entries; keep the far count incremental."""
+    unique = _last_occurrence(batch.rows, batch.envs, mem.num_envs)
+    rows = jnp.where(unique, batch.rows, mem.rows)  # out of bounds: dropped
+    idx = (rows, batch.envs)
+    old_far = jnp.sum(mem.far[batch.rows, batch.envs], axis=-1)
+    delta = jnp.sum(jnp.where(unique, jnp.sum(far, axis=-1) - old_far, 0)).astype(jnp.int32)
+    put = lambda array, new: array.at[idx].set(new, mode="drop")  # noqa: E731
+    return mem.replace(value=put(mem.value, value), vtbc=put(mem.vtbc, vtbc), rho=put(mem.rho, rho),
+                       far=put(mem.far, far), pi_mean=put(mem.pi_mean, pi_mean), pi_std=put(mem.pi_std, pi_std),
+                       far_count=mem.far_count + delta)
+
+
+def set_rewards(mem: ReplayMemory, reward: jax.Array) -> ReplayMemory:
+    return mem.replace(reward=reward)
+
+
+def refresh_final_values(mem: ReplayMemory, value_fn: Callable[[jax.Array], jax.Array]) -> ReplayMemory:
+    """Re-evaluate V(s_final) of stored truncation states with the current network (small ring)."""
+    return mem.replace(final_value=value_fn(mem.final_obs))
+
+
+def vtbc_coefficients(mem: ReplayMemory, gamma) -> tuple[jax.Array, jax.Array]:
+    """Vtbc_t = a_t + b_t Vtbc_{t+1} on the physical layout (chain cut at episode ends and at the
+    newest row)."""
+    c = jnp.minimum(1.0, mem.rho)
+    newest = (jnp.arange(mem.rows) == (mem.cursor - 1) % mem.rows)[:, None, None]
+    final = mem.final_value[mem.final_slot, jnp.arange(mem.num_envs)[None, :]]    # [R, E, N]
+    truncated = mem.truncated[..., None]
+    terminated = mem.terminated[..., None]
+    boundary_value = jnp.where(terminated, 0.0, jnp.where(truncated, final, mem.value))
+    cut = terminated | truncated | newest
+    a_cut = mem.value + c * (mem.reward + gamma * boundary_value - mem.value)
+    a_link = mem.value + c * (mem.reward - mem.value)
+    return jnp.where(cut, a_cut, a_link), jnp.where(cut, 0.0, c * gamma)
+
+
+def _compose(later, earlier):
+    # f_earlier(f_later(x)) for affine maps x -> a + b x.
+    a_later, b_later = later
+    a_earlier, b_earlier = earlier
+    return a_earlier + b_earlier * a_later, b_earlier * b_later
+
+
+def refresh_vtbc(mem: ReplayMemory, gamma) -> ReplayMemory:
+    """Recompute every V-tbc target from the cached V, rho and rewards: O(capacity), amortised.
+
+    Rolled into chronological order (oldest row first) for a reverse associative scan, then rolled
+    back; only the [R, E, N] coefficient arrays move, never the stored observations."""
+    a, b = vtbc_coefficients(mem, gamma)
+    oldest = jnp.where(mem.size < mem.rows, 0, mem.cursor)
+    a, b = jnp.roll(a, -oldest, axis=0), jnp.roll(b, -oldest, axis=0)
+    vtbc, _ = jax.lax.associative_scan(_compose, (a, b), reverse=True, axis=0)
+    return mem.replace(vtbc=jnp.roll(vtbc, oldest, axis=0))
+
+
+def observation_moments(mem: ReplayMemory) -> tuple[jax.Array, jax.Array]:
+    """Per-dimension mean and std over the filled rows (all environments and agents)."""
+    filled = (jnp.arange(mem.rows) < mem.size)[:, None, None, None]
+    count = jnp.maximum(mem.size * mem.num_envs * mem.num_agents, 1)
+    mean = jnp.sum(jnp.where(filled, mem.obs, 0.0), axis=(0, 1, 2)) / count
+    var = jnp.sum(jnp.where(filled, (mem.obs - mean) ** 2, 0.0), axis=(0, 1, 2)) / count
+    std = jnp.sqrt(var)
+    return mean, jnp.where(std < 1e-6, 1.0, std)  # constant features keep their scale
+
+
+def rescale(mem: ReplayMemory, mean: jax.Array, std: jax.Array) -> ReplayMemory:
+    return mem.replace(obs=(mem.obs - mean) / std, final_obs=(mem.final_obs - mean) / std)

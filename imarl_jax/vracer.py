@@ -1,0 +1,117 @@
+"""V-RACER with Remember-and-Forget Experience Replay (Novati & Koumoutsakos 2019), SPEC 3 and 4.
+
+One update: sample B time steps with all N agents, evaluate the network, take one Adam step on the
+summed per-(t, agent) losses below, write V, V-tbc, rho, the near/far flag and the current policy
+back to the sampled entries, and advance the ReF-ER schedules. Gradients (as losses to minimise):
+- value:  0.5 (Vtbc_t - V)^2 with Vtbc_t = V + min(1, rho)(Qret_t - V) held fixed;
+- policy: -beta (Qret_t - V) rho, only for near-policy samples (1/c < rho < c);
+- penalty: (1 - beta) KL(mu || pi), always.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from imarl_jax import distributions, replay
+
+
+@struct.dataclass
+class HParams:
+    """Numeric hyper-parameters as traced leaves: a sweep over them is a vmap, not a recompile."""
+    gamma: jax.Array
+    learning_rate: jax.Array
+    cutoff: jax.Array
+    target_off_policy: jax.Array
+    beta: jax.Array
+    annealing: jax.Array
+
+    @classmethod
+    def from_config(cls, vracer_config) -> "HParams":
+        c = vracer_config
+        f = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+        return cls(gamma=f(c.gamma), learning_rate=f(c.learning_rate), cutoff=f(c.cutoff),
+                   target_off_policy=f(c.target_off_policy), beta=f(c.beta), annealing=f(c.annealing))
+
+
+@struct.dataclass
+class ReferState:
+    beta: jax.Array
+    cutoff: jax.Array
+    learning_rate: jax.Array
+    num_updates: jax.Array  # int32, policy updates so far (k)
+
+    @classmethod
+    def init(cls, hp: HParams) -> "ReferState":
+        return cls(beta=hp.beta, cutoff=hp.cutoff, learning_rate=hp.learning_rate, num_updates=jnp.int32(0))
+
+
+@struct.dataclass
+class Policy:
+    """Static description of the acting distribution (hashable pieces only)."""
+    apply: Callable = struct.field(pytree_node=False)
+    kind: str = struct.field(pytree_node=False)
+    low: float = struct.field(pytree_node=False)
+    high: float = struct.field(pytree_node=False)
+
+
+def schedules(hp: HParams, num_updates: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """eta_k = eta0 / (1 + A k), c_k = c0 / (1 + A k)."""
+    decay = 1.0 + hp.annealing * num_updates.astype(jnp.float32)
+    return hp.learning_rate / decay, hp.cutoff / decay
+
+
+def next_beta(beta, learning_rate, off_policy_fraction, target_off_policy):
+    """ReF-ER penalty coefficient: drift towards 0 while too much of replay is far-policy."""
+    shrunk = (1.0 - learning_rate) * beta
+    return jnp.where(off_policy_fraction > target_off_policy, shrunk, shrunk + learning_rate)
+
+
+def sample_losses(params, policy: Policy, batch: replay.Batch, gamma, beta, cutoff, log_rho_clip: float):
+    """Per-(t, agent) losses [B, N] and the quantities written back to replay."""
+    value, mean, std = policy.apply(params, batch.obs)
+    log_pi = distributions.log_prob(policy.kind, batch.action, mean, std, policy.low, policy.high)
+    log_mu = distributions.log_prob(policy.kind, batch.action, batch.mu_mean, batch.mu_std, policy.low, policy.high)
+    rho = jnp.exp(jnp.clip(log_pi - log_mu, -log_rho_clip, log_rho_clip))
+    rho_fixed = jax.lax.stop_gradient(rho)
+    value_fixed = jax.lax.stop_gradient(value)
+    q_ret = batch.reward + gamma * batch.next_vtbc
+    vtbc = value_fixed + jnp.minimum(1.0, rho_fixed) * (q_ret - value_fixed)
+    near = (rho_fixed > 1.0 / cutoff) & (rho_fixed < cutoff)
+    value_loss = 0.5 * (vtbc - value) ** 2
+    policy_loss = -jnp.where(near, beta * (q_ret - value_fixed) * rho, 0.0)
+    penalty = (1.0 - beta) * distributions.kl(policy.kind, batch.mu_mean, batch.mu_std, mean, std,
+                                              policy.low, policy.high)
+    aux = {"value": value_fixed, "vtbc": vtbc, "rho": rho_fixed, "far": ~near,
+           "pi_mean": jax.lax.stop_gradient(mean), "pi_std": jax.lax.stop_gradient(std)}
+    return value_loss + policy_loss + penalty, aux
+
+
+def update(params, opt_state, mem: replay.ReplayMemory, refer: ReferState, key: jax.Array, hp: HParams,
+           policy: Policy, optimizer: optax.GradientTransformation, batch_size: int, log_rho_clip: float):
+    """One V-RACER/ReF-ER policy update; returns (params, opt_state, mem, refer, stats)."""
+    batch = replay.sample(mem, key, batch_size)
+
+    def loss_fn(p):
+        losses, aux = sample_losses(p, policy, batch, hp.gamma, refer.beta, refer.cutoff, log_rho_clip)
+        return jnp.sum(losses), aux  # summed over the B x N samples of the minibatch
+
+    (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
+    direction, opt_state = optimizer.update(grads, opt_state, params)
+    params = jax.tree_util.tree_map(lambda p, d: p - refer.learning_rate * d, params, direction)
+    mem = replay.write_back(mem, batch, aux["value"], aux["vtbc"], aux["rho"], aux["far"],
+                            aux["pi_mean"], aux["pi_std"])
+    num_updates = refer.num_updates + 1
+    learning_rate, cutoff = schedules(hp, num_updates)
+    beta = next_beta(refer.beta, learning_rate, mem.off_policy_fraction(), hp.target_off_policy)
+    refer = ReferState(beta=beta, cutoff=cutoff, learning_rate=learning_rate, num_updates=num_updates)
+    return params, opt_state, mem, refer, {"loss": loss}
+
+
+def make_optimizer(config) -> optax.GradientTransformation:
+    """Adam's direction only; the (annealed, traced) learning rate is applied by `update`."""
+    return optax.scale_by_adam(b1=config.adam_b1, b2=config.adam_b2, eps=config.adam_eps)

@@ -1,0 +1,168 @@
+"""V-RACER/ReF-ER formulas, the training loop, seeds, resume, NaN handling and the CLIs."""
+
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from imarl_jax import checkpoint, config as cfg, evaluate, replay, train, vracer
+from imarl_jax import distributions
+
+TINY = ["env.num_fish=4", "env.num_neighbours=2", "env.episode_length=10", "train.num_envs=2",
+        "train.total_steps=80", "train.log_every=20", "train.checkpoint_every=40", "train.progress=false",
+        "replay.capacity=80", "replay.start_size=20", "replay.refresh_every=5", "vracer.batch_size=4",
+        "networks.policy_width=8"]
+
+
+def tiny_config(*extra):
+    return cfg.from_dict(cfg.apply_overrides({}, [*TINY, *extra]))
+
+
+@pytest.fixture(scope="module")
+def trainer():
+    return train.make_train(tiny_config())
+
+
+# ----------------------------------------------------------------------------- formulas
+
+def test_refer_schedules_against_numpy():
+    hp = vracer.HParams(gamma=jnp.float32(0.99), learning_rate=jnp.float32(1e-3), cutoff=jnp.float32(4.0),
+                        target_off_policy=jnp.float32(0.1), beta=jnp.float32(0.3), annealing=jnp.float32(5e-3))
+    lr, c = vracer.schedules(hp, jnp.int32(200))
+    assert float(lr) == pytest.approx(1e-3 / (1 + 5e-3 * 200), rel=1e-6)
+    assert float(c) == pytest.approx(4.0 / (1 + 5e-3 * 200), rel=1e-6)
+    beta, ref = jnp.float32(0.3), 0.3
+    for frac in [0.05, 0.2, 0.3, 0.01, 0.15]:
+        beta = vracer.next_beta(beta, jnp.float32(0.01), jnp.float32(frac), 0.1)
+        ref = (1 - 0.01) * ref + (0.01 if frac <= 0.1 else 0.0)
+        assert float(beta) == pytest.approx(ref, rel=1e-6)
+
+
+def test_per_sample_losses_against_float64():
+    """A 'network' that outputs its parameters directly, so every term can be checked by hand."""
+    low, high = -1.0, 1.0
+    policy = vracer.Policy(apply=lambda p, obs: (p["v"] + 0 * obs[..., 0], p["m"] + 0 * obs[..., :1], p["s"] + 0 * obs[..., :1]),
+                           kind="clipped_normal", low=low, high=high)
+    params = {"v": jnp.float32(0.2), "m": jnp.asarray([0.1]), "s": jnp.asarray([0.3])}
+    batch = replay.Batch(rows=jnp.zeros(3, int), envs=jnp.zeros(3, int), obs=jnp.zeros((3, 1, 2)),
+                         action=jnp.asarray([[[0.15]], [[0.9]], [[-1.0]]]),
+                         mu_mean=jnp.asarray([[[0.12]], [[-0.5]], [[0.0]]]), mu_std=jnp.asarray([[[0.3]], [[0.2]], [[0.3]]]),
+                         reward=jnp.asarray([[1.0], [0.5], [-0.2]]), next_vtbc=jnp.asarray([[0.4], [0.0], [0.1]]))
+    gamma, beta, cutoff = 0.9, 0.3, 4.0
+    losses, aux = vracer.sample_losses(params, policy, batch, gamma, beta, cutoff, 7.0)
+    from scipy import stats
+    for i in range(3):
+        a, mu_m, mu_s = float(batch.action[i, 0, 0]), float(batch.mu_mean[i, 0, 0]), float(batch.mu_std[i, 0, 0])
+        lp = lambda m, s: (stats.norm.logcdf(low, m, s) if a <= low else stats.norm.logsf(high, m, s) if a >= high  # noqa: E731
+                           else stats.norm.logpdf(a, m, s))
+        rho = np.exp(np.clip(lp(0.1, 0.3) - lp(mu_m, mu_s), -7, 7))
+        q = float(batch.reward[i, 0]) + gamma * float(batch.next_vtbc[i, 0])
+        vtbc = 0.2 + min(1.0, rho) * (q - 0.2)
+        assert float(aux["rho"][i, 0]) == pytest.approx(rho, rel=1e-4)
+        assert float(aux["vtbc"][i, 0]) == pytest.approx(vtbc, rel=1e-4)
+        near = 1 / cutoff < rho < cutoff
+        assert bool(aux["far"][i, 0]) == (not near)
+        kl = float(distributions.kl("clipped_normal", jnp.asarray([mu_m]), jnp.asarray([mu_s]), jnp.asarray([0.1]),
+                                    jnp.asarray([0.3]), low, high))
+        expected = 0.5 * (vtbc - 0.2) ** 2 - (beta * (q - 0.2) * rho if near else 0.0) + (1 - beta) * kl
+        assert float(losses[i, 0]) == pytest.approx(expected, rel=1e-4, abs=1e-6)
+    # Far-policy samples contribute no policy-gradient term: only value and KL depend on params.
+    assert bool(aux["far"][1, 0])
+
+
+# ----------------------------------------------------------------------------- the loop
+
+def test_training_updates_and_counts(trainer):
+    hp = trainer.hparams()
+    state = train.init_states(trainer, [0])
+    state, m = train.make_advance(trainer, 30)(state, hp, jnp.int32(0))
+    assert int(m["env_steps"][0]) == 60 and int(m["policy_updates"][0]) > 0
+    assert bool(state.scaler.fitted[0])
+    # Far-policy count is exact (a recount over the filled replay).
+    mem = jax.tree_util.tree_map(lambda x: x[0], state.replay)
+    assert int(mem.far_count) == int(jnp.sum(mem.far[: int(mem.size)]))
+    # The unbatched schedule agrees with the state's own update counter.
+    assert int(state.refer.num_updates[0]) == int(trainer.updates_before(jnp.int32(30)))
+    assert m["episodes"][0] == 6 and np.isfinite(m["episode_return"][0]) and 0 <= m["rotation"][0] <= 1
+
+
+def test_training_episodes_start_from_fresh_states(trainer):
+    # SPEC 9: the reference cycled over only 3 initial-position seeds.
+    hp = trainer.hparams()
+    state = jax.tree_util.tree_map(lambda x: x[0], train.init_states(trainer, [0]))
+
+    def body(carry, _):
+        s, i = carry
+        s = trainer.iteration(s, hp, i)
+        return (s, i + 1), (s.env_state.positions, s.env_state.t)
+
+    _, (positions, t) = jax.jit(lambda s: jax.lax.scan(body, (s, jnp.int32(0)), None, length=60))(state)
+    starts = np.asarray(positions)[np.asarray(t) == 0]  # [episodes, N, 3]
+    assert len(starts) == 12  # 60 iterations x 2 environments / T = 10
+    flat = starts.reshape(len(starts), -1)
+    assert len({tuple(np.round(r, 5)) for r in flat}) == len(starts)
+
+
+def test_vmapped_seeds_equal_single_seed_runs(trainer):
+    hp = trainer.hparams()
+    advance = train.make_advance(trainer, 25)
+    both, _ = advance(train.init_states(trainer, [3, 4]), hp, jnp.int32(0))
+    single, _ = advance(train.init_states(trainer, [4]), hp, jnp.int32(0))
+    for a, b in zip(jax.tree_util.tree_leaves(both.policy_params), jax.tree_util.tree_leaves(single.policy_params)):
+        np.testing.assert_allclose(np.asarray(a[1]), np.asarray(b[0]), rtol=1e-5, atol=1e-6)
+    assert not np.allclose(np.asarray(jax.tree_util.tree_leaves(both.policy_params)[0][0]),
+                           np.asarray(jax.tree_util.tree_leaves(both.policy_params)[0][1]))
+
+
+def test_resume_continues_exactly_and_evaluate(tmp_path):
+    full = tiny_config()
+    train.run(full, str(tmp_path / "full"), num_seeds=2, progress=False)
+    half = tiny_config("train.total_steps=40")
+    train.run(half, str(tmp_path / "half"), num_seeds=2, progress=False)
+    resumed = cfg.load_config(str(tmp_path / "half" / "config.yaml"), ["train.total_steps=80"])
+    train.run(resumed, str(tmp_path / "half"), num_seeds=2, resume=True, progress=False)
+    _, a, seeds = checkpoint.restore(str(tmp_path / "full"))
+    _, b, _ = checkpoint.restore(str(tmp_path / "half"))
+    assert seeds == [0, 1] and int(a.env_steps[0]) == 80
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    rows = [json.loads(line) for line in open(tmp_path / "half" / "metrics.jsonl")]
+    assert [r["env_steps"] for r in rows if r["seed"] == 0] == [20, 40, 60, 80]
+    required = {"seed", "env_steps", "policy_updates", "episode_return", "beta", "off_policy_fraction",
+                "learning_rate", "wall_time", "rotation", "polarization"}
+    assert required <= set(rows[0])
+    assert os.path.exists(tmp_path / "full" / "summary.json") and os.path.exists(tmp_path / "full" / "config.yaml")
+    report = evaluate.evaluate_run(str(tmp_path / "full"), seed_index=1, episodes=3)
+    assert report["seed"] == 1 and report["episodes"] == 3 and len(report["rotation"]) == 3
+    assert np.isfinite(report["return_mean"])
+
+
+def test_nan_stops_with_intact_checkpoint(tmp_path):
+    # Updates (and the blow-up) start in the second chunk, after the first checkpoint.
+    bad = tiny_config("vracer.learning_rate=1e30", "train.total_steps=200", "train.checkpoint_every=20",
+                      "replay.start_size=40")
+    with pytest.raises(train.NonFiniteError, match="NaN or infinity in the policy at env step"):
+        train.run(bad, str(tmp_path / "nan"), progress=False)
+    step = checkpoint.latest_step(str(tmp_path / "nan"))
+    assert step is not None
+    _, state, _ = checkpoint.restore(str(tmp_path / "nan"))
+    assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree_util.tree_leaves(state.policy_params))
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--set", "vracer.gama=0.9"], "vracer.gama: unknown key"),
+    (["--config", "configs/nope.yaml"], "nope.yaml: config file not found"),
+    (["--seeds", "0"], "--seeds: 0 is out of range"),
+    (["--set", "train.num_envs=-1"], "train.num_envs: -1 is out of range"),
+])
+def test_cli_bad_input_exits_2_with_one_line(args, message):
+    proc = subprocess.run([sys.executable, "-m", "imarl_jax.train", *args], capture_output=True, text=True, timeout=120,
+                          cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and message in lines[0] and "Traceback" not in proc.stderr
