@@ -273,11 +273,6 @@ def _finite(tree) -> bool:
     return all(bool(jnp.all(jnp.isfinite(x))) for x in leaves)
 
 
-def _json_value(x):
-    x = float(x)
-    return None if math.isnan(x) or math.isinf(x) else x
-
-
 class NonFiniteError(RuntimeError):
     pass
 

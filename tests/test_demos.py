@@ -1,10 +1,7 @@
 """Demonstration files: generation, round trip and rejection of bad files; CMA-ES objective."""
 
-import json
-import os
 import subprocess
 import sys
-import zipfile
 
 import jax
 import jax.numpy as jnp
