@@ -19,9 +19,10 @@ class ConfigError(ValueError):
 
 
 def spec(default: Any = dataclasses.MISSING, *, low: float | None = None, high: float | None = None,
-         choices: tuple | None = None, low_open: bool = False, doc: str = "") -> Any:
-    """Declare a field with its allowed range or choices; `doc` says why the default is what it is."""
-    metadata = {"low": low, "high": high, "choices": choices, "low_open": low_open, "doc": doc}
+         choices: tuple | None = None, low_open: bool = False, doc: str = "", key: str | None = None) -> Any:
+    """Declare a field with its allowed range or choices; `doc` says why the default is what it is;
+    `key` is the name in YAML when it differs from the field's (`from` is a Python keyword)."""
+    metadata = {"low": low, "high": high, "choices": choices, "low_open": low_open, "doc": doc, "key": key}
     if isinstance(default, (list, dict, set)):
         raise TypeError("use tuples for sequence defaults (parameter classes are frozen)")
     return dataclasses.field(default=default, metadata=metadata)
@@ -89,13 +90,17 @@ def _check_value(key: str, tp: Any, value: Any, meta: Mapping[str, Any]) -> Any:
     return value
 
 
+def _key_of(f: dataclasses.Field) -> str:
+    return f.metadata.get("key") or f.name
+
+
 def build(cls: type, data: Mapping[str, Any] | None, prefix: str = "") -> Any:
     """Validate `data` against the parameter dataclass `cls` and return an instance."""
     data = {} if data is None else data
     if not isinstance(data, Mapping):
         raise ConfigError(f"{prefix or cls.__name__}: expected a mapping, got {data!r}")
     hints = _resolved_hints(cls)
-    fields = {f.name: f for f in dataclasses.fields(cls)}
+    fields = {_key_of(f): f for f in dataclasses.fields(cls)}
     for key in data:
         if key not in fields:
             where = f"{prefix}.{key}" if prefix else str(key)
@@ -104,10 +109,10 @@ def build(cls: type, data: Mapping[str, Any] | None, prefix: str = "") -> Any:
     for name, f in fields.items():
         key = f"{prefix}.{name}" if prefix else name
         if name in data:
-            values[name] = _check_value(key, hints[name], data[name], f.metadata)
+            values[f.name] = _check_value(key, hints[f.name], data[name], f.metadata)
         elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
-            if dataclasses.is_dataclass(hints[name]):
-                values[name] = build(hints[name], {}, prefix=key)
+            if dataclasses.is_dataclass(hints[f.name]):
+                values[f.name] = build(hints[f.name], {}, prefix=key)
             else:
                 raise ConfigError(f"{key}: required key is missing")
     instance = cls(**values)
@@ -121,7 +126,7 @@ def to_dict(instance: Any) -> dict[str, Any]:
     """Plain nested dict (tuples become lists) for YAML/JSON output."""
     def convert(value: Any) -> Any:
         if dataclasses.is_dataclass(value):
-            return {f.name: convert(getattr(value, f.name)) for f in dataclasses.fields(value)}
+            return {_key_of(f): convert(getattr(value, f.name)) for f in dataclasses.fields(value)}
         if isinstance(value, tuple):
             return [convert(v) for v in value]
         return value

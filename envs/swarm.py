@@ -45,7 +45,8 @@ class SwarmParams:
                        doc="forward-RL reward: R_t/T for all, or each fish's angular momentum along M")
     init_radius_factor: float = spec(0.1, low=0.0, low_open=True,
                                      doc="initial ball radius = N^(1/3) * factor * r_a")
-    max_init_tries: int = spec(100, low=1, doc="resampling budget for an initial state in which every fish perceives another")
+    max_init_tries: int = spec(8, low=1, doc="candidate initial states drawn at once; the first in which every fish "
+                               "perceives another is used (25 fish: 99.9% of draws qualify)")
 
     def validate(self, prefix: str) -> None:
         if self.num_neighbours > self.num_fish - 1:
@@ -179,26 +180,31 @@ def perceives_someone(positions: jax.Array, headings: jax.Array, zone: Zone) -> 
     return jnp.any(repel | orient | attract, axis=1)
 
 
+VON_MISES_PROPOSALS = 24
+
+
 def sample_von_mises(key: jax.Array, kappa: float, shape: tuple) -> jax.Array:
-    """Von Mises(0, kappa) by Best & Fisher (1979) rejection, vectorised with a while loop."""
+    """Von Mises(0, kappa) by Best & Fisher (1979) rejection with a fixed number of proposals.
+
+    Each sample draws `VON_MISES_PROPOSALS` proposals at once and keeps the first accepted one.
+    No while loop: on a GPU every trip of a while loop copies its predicate to the host and drains
+    the launch queue. Acceptance is at least 0.658 per proposal (kappa = 400: 0.658), so all 24
+    fail with probability < 0.342^24 = 7e-12; that sample falls back to the normal approximation
+    N(0, 1/kappa)."""
     tau = 1.0 + math.sqrt(1.0 + 4.0 * kappa * kappa)
     rho = (tau - math.sqrt(2.0 * tau)) / (2.0 * kappa)
     r = (1.0 + rho * rho) / (2.0 * rho)
-
-    def body(carry):
-        key, value, done = carry
-        key, sub = jax.random.split(key)
-        u1, u2, u3 = jax.random.uniform(sub, (3,) + shape, minval=1e-12, maxval=1.0)
-        z = jnp.cos(jnp.pi * u1)
-        f = (1.0 + r * z) / (r + z)
-        c = kappa * (r - f)
-        accept = (c * (2.0 - c) - u2 > 0) | (jnp.log(c / u2) + 1.0 - c >= 0)
-        sample = jnp.sign(u3 - 0.5) * jnp.arccos(jnp.clip(f, -1.0, 1.0))
-        take = accept & ~done
-        return key, jnp.where(take, sample, value), done | accept
-
-    init = (key, jnp.zeros(shape), jnp.zeros(shape, dtype=bool))
-    return jax.lax.while_loop(lambda c: ~jnp.all(c[2]), body, init)[1]
+    k_u, k_fallback = jax.random.split(key)
+    u1, u2, u3 = jax.random.uniform(k_u, (3, VON_MISES_PROPOSALS) + shape, minval=1e-12, maxval=1.0)
+    z = jnp.cos(jnp.pi * u1)
+    f = (1.0 + r * z) / (r + z)
+    c = kappa * (r - f)
+    accept = (c * (2.0 - c) - u2 > 0) | (jnp.log(c / u2) + 1.0 - c >= 0)
+    proposals = jnp.sign(u3 - 0.5) * jnp.arccos(jnp.clip(f, -1.0, 1.0))
+    first = jnp.argmax(accept, axis=0)
+    sample = jnp.take_along_axis(proposals, first[None], axis=0)[0]
+    fallback = jax.random.normal(k_fallback, shape) / math.sqrt(kappa)
+    return jnp.where(jnp.any(accept, axis=0), sample, fallback)
 
 
 def turn_towards(headings: jax.Array, desired: jax.Array, max_turn: float) -> jax.Array:
@@ -304,17 +310,12 @@ class SwarmEnv:
             headings = normalise(jax.random.normal(k_head, (n, 3)))
             return direction * radius, headings
 
-        def cond(carry):
-            i, _, positions, headings = carry
-            return (i < self.params.max_init_tries) & ~jnp.all(perceives_someone(positions, headings, zone))
-
-        def body(carry):
-            i, k, _, _ = carry
-            k, sub = jax.random.split(k)
-            return (i + 1, k, *sample(sub))
-
-        key, sub = jax.random.split(key)
-        _, _, positions, headings = jax.lax.while_loop(cond, body, (jnp.int32(0), key, *sample(sub)))
+        # All candidates at once rather than a resampling while loop (no host round trip per trip
+        # on a GPU); the first valid candidate is used, the last one if none is.
+        positions, headings = jax.vmap(sample)(jax.random.split(key, self.params.max_init_tries))
+        valid = jax.vmap(lambda p, h: jnp.all(perceives_someone(p, h, zone)))(positions, headings)
+        pick = jnp.where(jnp.any(valid), jnp.argmax(valid), self.params.max_init_tries - 1)
+        positions, headings = positions[pick], headings[pick]
         state = SwarmState(positions=positions, headings=headings, t=jnp.int32(0))
         return state, self.observe(state)
 

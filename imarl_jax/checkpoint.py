@@ -6,6 +6,12 @@
 Checkpoints live in `run_dir/checkpoints/<env_steps>`; orbax writes each into a temporary
 directory and renames it when complete, so an interrupted save never replaces a good one. The
 state of an S-seed run has a leading seed axis on every leaf.
+
+Beside each checkpoint goes a light export, `run_dir/export.npz` (a few MB: policy and reward
+parameters, observation scaling, controller, counters; no replay), which is what analysis, reward
+transfer and evaluation on another machine need:
+
+    export = load_export("runs/NAME")    # dict of numpy arrays with a leading seed axis + "meta"
 """
 
 from __future__ import annotations
@@ -17,6 +23,7 @@ import shutil
 import jax
 import numpy as np
 import orbax.checkpoint as ocp
+from flax import traverse_util
 
 from imarl_jax.config import load_config
 
@@ -72,3 +79,75 @@ def restore(run_dir: str, step: int | None = None, trainer=None):
     shapes = jax.eval_shape(jax.vmap(trainer.init), keys)
     state = ocp.StandardCheckpointer().restore(os.path.join(_dir(run_dir), str(step)), _abstract(shapes))
     return config, state, seeds
+
+
+# ----------------------------------------------------------------------------- light export
+
+EXPORT = "export.npz"
+
+
+def light_tree(state) -> dict:
+    """The parts of a (seed-batched) training state that analysis needs, as a nested dict."""
+    tree = {"policy_params": state.policy_params,
+            "scaler": {"mean": state.scaler.mean, "std": state.scaler.std, "fitted": state.scaler.fitted},
+            "env_steps": state.env_steps, "policy_updates": state.refer.num_updates, "beta": state.refer.beta}
+    if state.gcl is not None:
+        tree["reward_params"] = state.gcl.params
+        tree["controller"] = {"weights": state.gcl.controller.weights, "std": state.gcl.controller.std}
+        tree["reward_updates"] = state.gcl.num_updates
+    return tree
+
+
+def save_export(run_dir: str, state, step: int, seeds) -> str:
+    flat = traverse_util.flatten_dict(jax.device_get(light_tree(state)), sep="/")
+    meta = {"step": int(step), "seeds": list(seeds)}
+    path = os.path.join(run_dir, EXPORT)
+    tmp = path + ".tmp.npz"
+    np.savez(tmp, meta=np.array(json.dumps(meta)), **{k: np.asarray(v) for k, v in flat.items()})
+    os.replace(tmp, path)
+    return path
+
+
+def load_export(run_dir: str, step: int | None = None) -> dict:
+    """Nested dict of the light export (leading seed axis). Reads `export.npz`; with `step`, or
+    when there is no export, the full checkpoint is restored and reduced instead."""
+    from envs.schema import ConfigError
+    path = os.path.join(run_dir, EXPORT)
+    if step is None and os.path.exists(path):
+        with np.load(path, allow_pickle=False) as f:
+            data = {k: f[k] for k in f.files}
+        meta = json.loads(str(data.pop("meta")))
+        tree = traverse_util.unflatten_dict(data, sep="/")
+        tree["meta"] = meta
+        return tree
+    if latest_step(run_dir) is None:
+        raise ConfigError(f"{run_dir}: neither {EXPORT} nor a checkpoint")
+    _, state, seeds = restore(run_dir, step)
+    tree = jax.device_get(light_tree(state))
+    tree["meta"] = {"step": int(np.asarray(state.env_steps)[0]), "seeds": seeds}
+    return tree
+
+
+def load_frozen_reward(run_dir: str, seed_index: int = 0, step: int | None = None, env=None):
+    """The learned reward of seed `seed_index` of a run, as a `gcl.LearnedReward`."""
+    from envs.schema import ConfigError
+    from imarl_jax import gcl, train
+
+    config_path = os.path.join(run_dir, "config.yaml")
+    if not os.path.exists(config_path):
+        raise ConfigError(f"reward.from: {run_dir} is not a run directory (no config.yaml)")
+    source = load_config(config_path)
+    if not source.gcl.enabled:
+        raise ConfigError(f"reward.from: {run_dir} did not learn a reward (gcl.enabled is false)")
+    export = load_export(run_dir, step)
+    seeds = export["meta"]["seeds"]
+    if not 0 <= seed_index < len(seeds):
+        raise ConfigError(f"reward.seed: {seed_index} is out of range; {run_dir} has {len(seeds)} seeds")
+    if env is not None and env.obs_dim != source.env.make().obs_dim:
+        raise ConfigError(f"reward.from: {run_dir} learned a reward of {source.env.make().obs_dim}-dim observations, "
+                          f"this environment has {env.obs_dim}")
+    pick = lambda x: jax.numpy.asarray(np.asarray(x)[seed_index])  # noqa: E731
+    return gcl.LearnedReward(params=jax.tree_util.tree_map(pick, export["reward_params"]),
+                              mean=pick(export["scaler"]["mean"]), std=pick(export["scaler"]["std"]),
+                              network=train.make_reward_network(source),
+                              state_action=source.gcl.reward_input == "state_action")

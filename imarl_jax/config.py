@@ -90,14 +90,55 @@ class NetworkConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class GclConfig:
+    """Reward learning by guided cost learning (SPEC 5); off for forward RL."""
+    enabled: bool = spec(False, doc="learn the reward from demonstrations (IMARL); false: forward RL")
+    demos: str = spec("data/swarm_milling.npz", doc="demonstration file; generated first if missing (swarm)")
+    demo_episodes: int = spec(50, low=1, doc="episodes to generate when the demo file is missing")
+    demo_min_rotation: float = spec(0.8, low=0.0, high=1.0, doc="acceptance threshold of generated demos")
+    demo_seed: int = spec(0, low=0)
+    reward_input: str = spec("state", choices=("state", "state_action"), doc="reference: the state")
+    reward_every: int = spec(10_000, low=1, doc="environment steps between reward updates (reference: 5000)")
+    demo_batch: int = spec(16, low=1, doc="M1 demonstration trajectories per reward update")
+    background_batch: int = spec(16, low=1, doc="M2 background trajectories per reward update")
+    background_size: int = spec(512, low=1, doc="per-agent trajectories kept; held as size // N episodes")
+    pooling: str = spec("full", choices=("full", "minibatch"),
+                        doc="importance-weight pool: every distribution, or the sampled ones (reference)")
+    learning_rate: float = spec(1e-4, low=0.0, low_open=True, doc="reward Adam step (reference: 1e-4 / N)")
+    adam_b1: float = spec(0.9, low=0.0, high=1.0)
+    adam_b2: float = spec(0.999, low=0.0, high=1.0)
+    adam_eps: float = spec(1e-8, low=0.0, low_open=True)
+    refresh_chunk: int = spec(4096, low=1, doc="replay rows per chunk when replay rewards are re-evaluated")
+
+
+@dataclasses.dataclass(frozen=True)
+class RewardConfig:
+    """Train on a frozen learned reward instead of the environment's (reward transfer)."""
+    from_run: str | None = spec(None, key="from", doc="run directory whose learned reward is used")
+    seed: int = spec(0, low=0, doc="which seed of that run (index into its seeds)")
+    step: int | None = spec(None, low=0, doc="checkpoint step of that run (default: its latest)")
+
+
+@dataclasses.dataclass(frozen=True)
 class Config:
     env: EnvConfig = dataclasses.field(default_factory=EnvConfig)
     train: TrainConfig = dataclasses.field(default_factory=TrainConfig)
     replay: ReplayConfig = dataclasses.field(default_factory=ReplayConfig)
     vracer: VracerConfig = dataclasses.field(default_factory=VracerConfig)
     networks: NetworkConfig = dataclasses.field(default_factory=NetworkConfig)
+    gcl: GclConfig = dataclasses.field(default_factory=GclConfig)
+    reward: RewardConfig = dataclasses.field(default_factory=RewardConfig)
 
     def validate(self, prefix: str) -> None:
+        if self.gcl.enabled and self.reward.from_run is not None:
+            raise ConfigError("reward.from: a frozen learned reward needs gcl.enabled: false")
+        if self.gcl.enabled:
+            agents = self.env.make().num_agents
+            if self.gcl.background_size < agents:
+                raise ConfigError(f"gcl.background_size: {self.gcl.background_size} is out of range; must be >= "
+                                  f"the agents of one episode ({agents})")
+            if self.replay.capacity // self.train.num_envs < self.env.make().episode_length:
+                raise ConfigError("replay.capacity: must hold at least one whole episode per environment for GCL")
         usable = (self.replay.capacity // self.train.num_envs) * self.train.num_envs
         if self.replay.start_size > usable:
             raise ConfigError(f"replay.start_size: {self.replay.start_size} is out of range; must be <= "

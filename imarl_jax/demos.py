@@ -3,6 +3,7 @@
 File format (`.npz`), K episodes of T steps and N agents:
     obs [K,T,N,obs_dim] float32, actions [K,T,N,act_dim] float32, rewards [K,T,N] float32
     swarm only: positions, headings [K,T,N,3], rotation, polarization [K,T] (all float32)
+    optional: lengths [K] integer, valid steps of episodes that ended early (default: all T)
     meta: a JSON string (environment name and parameters, seeds, radii, acceptance rate, version)
 Index t of every array describes the state s_t that obs[t] observes and the action taken there;
 rewards[t] is the environment reward of that transition.
@@ -49,6 +50,7 @@ class Demos:
     rewards: np.ndarray
     meta: dict
     extras: dict  # swarm: positions, headings, rotation, polarization
+    lengths: np.ndarray  # [K] int32
 
     @property
     def num_episodes(self) -> int:
@@ -122,7 +124,13 @@ def load(path: str, env_name: str | None = None, obs_dim: int | None = None,
         if not np.all(np.isfinite(array)):
             fail(f"{key} contains NaN or infinite values")
     extras = {key: data[key] for key in SWARM_KEYS if key in data}
-    return Demos(obs=obs, actions=actions, rewards=rewards, meta=meta, extras=extras)
+    lengths = data.get("lengths", np.full((k,), t))
+    if lengths.shape != (k,) or not np.issubdtype(lengths.dtype, np.integer):
+        fail(f"lengths must be {k} integers, got shape {list(lengths.shape)} and dtype {lengths.dtype}")
+    if np.any(lengths < 1) or np.any(lengths > t):
+        fail(f"lengths must lie in [1, {t}]")
+    return Demos(obs=obs, actions=actions, rewards=rewards, meta=meta, extras=extras,
+                 lengths=lengths.astype(np.int32))
 
 
 # ----------------------------------------------------------------------------- generation

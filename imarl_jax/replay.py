@@ -38,6 +38,8 @@ class ReplayMemory:
     terminated: jax.Array   # [R, E] bool: s_{t+1} is terminal
     truncated: jax.Array    # [R, E] bool: the episode was cut after this step
     final_slot: jax.Array   # [R, E] int32: slot of s_final in final_obs (truncated rows)
+    episode_step: jax.Array  # [R, E] int32: index of this step within its episode
+    next_episode_step: jax.Array  # [E] int32: the index the next inserted step gets
     final_obs: jax.Array    # [F, E, N, D]
     final_value: jax.Array  # [F, E, N]
     final_cursor: jax.Array  # [E] int32
@@ -94,6 +96,7 @@ def init(capacity: int, num_envs: int, num_agents: int, obs_dim: int, act_dim: i
         rho=jnp.ones(shape, f32), far=jnp.zeros(shape, bool),
         terminated=jnp.zeros(sshape, bool), truncated=jnp.zeros(sshape, bool),
         final_slot=jnp.zeros(sshape, jnp.int32),
+        episode_step=jnp.zeros(sshape, jnp.int32), next_episode_step=jnp.zeros((num_envs,), jnp.int32),
         final_obs=jnp.zeros((finals, num_envs, num_agents, obs_dim), f32),
         final_value=jnp.zeros((finals, num_envs, num_agents), f32),
         final_cursor=jnp.zeros((num_envs,), jnp.int32),
@@ -119,6 +122,8 @@ def insert(mem: ReplayMemory, obs, action, mu_mean, mu_std, reward, value, termi
         far=mem.far.at[row].set(jnp.zeros_like(value, bool)),
         terminated=mem.terminated.at[row].set(terminated), truncated=mem.truncated.at[row].set(truncated),
         final_slot=mem.final_slot.at[row].set(slot),
+        episode_step=mem.episode_step.at[row].set(mem.next_episode_step),
+        next_episode_step=jnp.where(terminated | truncated, 0, mem.next_episode_step + 1),
         final_obs=final_obs_all, final_value=final_value_all,
         final_cursor=jnp.where(truncated, (slot + 1) % finals, slot),
         cursor=(row + 1) % mem.rows, size=jnp.minimum(mem.size + 1, mem.rows),
@@ -225,3 +230,42 @@ def observation_moments(mem: ReplayMemory) -> tuple[jax.Array, jax.Array]:
 
 def rescale(mem: ReplayMemory, mean: jax.Array, std: jax.Array) -> ReplayMemory:
     return mem.replace(obs=(mem.obs - mean) / std, final_obs=(mem.final_obs - mean) / std)
+
+
+# ----------------------------------------------------------------------------- whole episodes (GCL)
+
+
+@struct.dataclass
+class Episodes:
+    """Finished episodes located in replay, newest first."""
+    start: jax.Array   # [K] physical row of the first step
+    env: jax.Array     # [K]
+    length: jax.Array  # [K] steps
+    age: jax.Array     # [K] rows written since the episode's last step (0: the newest row)
+    valid: jax.Array   # [K] bool: found (fewer finished episodes than asked for are stored)
+
+
+def finished_episodes(mem: ReplayMemory, count: int) -> Episodes:
+    """The `count` most recently finished complete episodes. O(capacity): amortised callers only.
+
+    Works in chronological order (oldest row first). An episode whose first steps were already
+    overwritten by the ring is not complete and is never returned."""
+    oldest = jnp.where(mem.size < mem.rows, 0, mem.cursor)
+    done = jnp.roll(mem.terminated | mem.truncated, -oldest, axis=0)          # [R, E]
+    position = jnp.arange(mem.rows)[:, None]
+    start = position - jnp.roll(mem.episode_step, -oldest, axis=0)            # chronological
+    complete = done & (position < mem.size) & (start >= 0)
+    flat = complete.reshape(-1)[::-1]                                          # newest first
+    (index,) = jnp.nonzero(flat, size=count, fill_value=flat.shape[0] - 1)
+    index = flat.shape[0] - 1 - index
+    row, env = index // mem.num_envs, index % mem.num_envs
+    valid = jnp.arange(count) < jnp.sum(flat)
+    return Episodes(start=(start[row, env] + oldest) % mem.rows, env=env, length=row - start[row, env] + 1,
+                    age=mem.size - 1 - row, valid=valid)
+
+
+def episode_steps(mem: ReplayMemory, start: jax.Array, env: jax.Array, steps: int) -> tuple[jax.Array, jax.Array]:
+    """obs [steps, N, D] and action [steps, N, A] of the episode of `env` starting at row `start`
+    (rows past its length are whatever follows; mask them with the length)."""
+    rows = (start + jnp.arange(steps)) % mem.rows
+    return mem.obs[rows, env], mem.action[rows, env]

@@ -7,6 +7,11 @@
 One iteration: act in E environments (automatic reset), store the time step, run the policy
 updates once replay holds `start_size` steps (fitting the state rescaling the first time), advance
 the ReF-ER schedules, refresh the V-tbc targets at amortised intervals, accumulate metrics.
+With `gcl.enabled` (IMARL) the same iteration also learns the reward: once replay is ready the
+demonstration controller is fitted and the background set seeded from replay; every
+`gcl.reward_every` environment steps one episode and its policy snapshot enter the background
+set, the reward takes one Adam step, every replay reward is re-evaluated and the V-tbc targets
+recomputed. With `reward.from` the replay rewards come from a frozen learned reward.
 Python runs only between chunks of iterations, to log and checkpoint.
 
     python -m imarl_jax.train --config configs/swarm_rl.yaml [--set k=v ...] [--seeds S]
@@ -29,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from imarl_jax import distributions, networks, replay, vracer
+from imarl_jax import distributions, gcl, networks, replay, vracer
 from imarl_jax.config import Config, cli_main, load_config, save_config
 
 
@@ -61,6 +66,20 @@ class MetricSums:
     info: dict           # name -> sum over finished episodes of the episode's time average
     loss: jax.Array
     updates: jax.Array
+    reward: dict         # GCL statistic -> sum over the reward updates since the last log
+    reward_updates: jax.Array
+
+
+REWARD_STATS = ("demo_return", "background_return", "log_z", "ess", "ess_z", "objective")
+
+
+@struct.dataclass
+class HParams:
+    """Every traced hyper-parameter of a run (a sweep over these is a vmap)."""
+    vracer: vracer.HParams
+    gcl: gcl.HParams
+
+
 
 
 @struct.dataclass
@@ -76,6 +95,7 @@ class TrainState:
     key: jax.Array
     env_steps: jax.Array      # int32: time steps taken, summed over environments
     metrics: MetricSums
+    gcl: gcl.GCLState | None = None   # reward params, background set, log-q cache (IMARL only)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -87,9 +107,25 @@ class Trainer:
     optimizer: Any
     updates_per_iteration: int
     info_keys: tuple
+    reward_network: networks.Reward
+    reward_optimizer: Any
+    frozen_reward: gcl.LearnedReward | None = None
+    demos: gcl.DemoData | None = None   # host arrays; passed into the program, not baked into it
 
-    def hparams(self) -> vracer.HParams:
-        return vracer.HParams.from_config(self.config.vracer)
+    @property
+    def learns_reward(self) -> bool:
+        return self.config.gcl.enabled
+
+    @property
+    def background_slots(self) -> int:
+        return self.config.gcl.background_size // self.env.num_agents
+
+    def hparams(self) -> HParams:
+        return HParams(vracer=vracer.HParams.from_config(self.config.vracer),
+                       gcl=gcl.HParams.from_config(self.config.gcl))
+
+    def demo_data(self) -> gcl.DemoData | None:
+        return None if self.demos is None else jax.tree_util.tree_map(jnp.asarray, self.demos)
 
     # -- initial state
     def init(self, key: jax.Array) -> TrainState:
@@ -101,18 +137,54 @@ class Trainer:
         env_state, obs = jax.vmap(env.reset)(jax.random.split(k_env, e))
         mem = replay.init(cfg.replay.capacity, e, env.num_agents, env.obs_dim, env.act_dim, env.episode_length)
         zeros_e = jnp.zeros((e,), jnp.float32)
+        gcl_state = self._init_gcl_state(jax.random.fold_in(k_params, 1), params) if self.learns_reward else None
         return TrainState(
             policy_params=params, policy_opt=self.optimizer.init(params), replay=mem,
             env_state=env_state, obs=obs,
             episodes=EpisodeTracker(returns=zeros_e, length=jnp.zeros((e,), jnp.int32),
                                     info={k: zeros_e for k in self.info_keys}),
-            refer=vracer.ReferState.init(self.hparams()),
+            refer=vracer.ReferState.init(self.hparams().vracer),
             scaler=Scaler(mean=jnp.zeros((env.obs_dim,)), std=jnp.ones((env.obs_dim,)), fitted=jnp.bool_(False)),
-            key=key, env_steps=jnp.int32(0), metrics=self._zero_metrics())
+            key=key, env_steps=jnp.int32(0), metrics=self._zero_metrics(), gcl=gcl_state)
+
+    def _init_gcl_state(self, key: jax.Array, policy_params) -> gcl.GCLState:
+        env, demos = self.env, self.demos
+        reward_params = self.reward_network.init(key, jnp.zeros((self._reward_input_dim(),), jnp.float32))
+        slots = self.background_slots
+        columns = demos.obs.shape[0] * demos.obs.shape[2] + slots * env.num_agents
+        a = env.act_dim
+        return gcl.GCLState(
+            params=reward_params, opt_state=self.reward_optimizer.init(reward_params),
+            controller=gcl.Controller(weights=jnp.zeros((env.obs_dim + 1, a)), std=jnp.ones((a,))),
+            background=gcl.init_background(slots, env.episode_length, env.num_agents, env.obs_dim, a, policy_params),
+            log_q=jnp.zeros((1 + slots, columns), jnp.float32), num_updates=jnp.int32(0))
 
     def _zero_metrics(self) -> MetricSums:
         z = jnp.float32(0)
-        return MetricSums(episodes=z, returns=z, length=z, info={k: z for k in self.info_keys}, loss=z, updates=z)
+        return MetricSums(episodes=z, returns=z, length=z, info={k: z for k in self.info_keys}, loss=z, updates=z,
+                          reward={k: z for k in REWARD_STATS}, reward_updates=z)
+
+    # -- rewards: the environment's, a learned one (GCL) or a frozen learned one
+    def _reward_input_dim(self) -> int:
+        extra = self.env.act_dim if self.config.gcl.reward_input == "state_action" else 0
+        return self.env.obs_dim + extra
+
+    def reward_fn(self, params, obs: jax.Array, action: jax.Array) -> jax.Array:
+        """Learned reward r(s, a) of rescaled observations [..., D] -> [...]."""
+        x = jnp.concatenate([obs, action], axis=-1) if self.config.gcl.reward_input == "state_action" else obs
+        return self.reward_network.apply(params, x)
+
+    def _replay_reward(self, state: TrainState, scaled_obs: jax.Array, action: jax.Array, env_reward: jax.Array):
+        """The reward that replay stores for a transition."""
+        if state.gcl is not None:
+            return self.reward_fn(state.gcl.params, scaled_obs, action)
+        if self.frozen_reward is not None:
+            return self.frozen_reward(scaled_obs * state.scaler.std + state.scaler.mean, action)
+        return env_reward
+
+    def _policy_log_prob(self, params, obs, action):
+        _, mean, std = self.network.apply(params, obs)
+        return distributions.log_prob(self.policy.kind, action, mean, std, self.policy.low, self.policy.high)
 
     # -- schedule: every seed runs in lockstep, so when to learn is a function of the iteration
     # index alone. Keeping these predicates unbatched keeps `lax.cond` a real branch under the
@@ -126,10 +198,16 @@ class Trainer:
         return self.updates_per_iteration * jnp.maximum(0, step - self.first_ready_iteration())
 
     # -- one iteration
-    def iteration(self, state: TrainState, hp: vracer.HParams, step: jax.Array) -> TrainState:
+    def reward_due(self, step: jax.Array) -> jax.Array:
+        """A reward update at iteration `step` (unbatched, like the other schedule predicates)."""
+        e, every = self.config.train.num_envs, self.config.gcl.reward_every
+        return (step >= self.first_ready_iteration()) & ((step + 1) * e // every != step * e // every)
+
+    def iteration(self, state: TrainState, hp: HParams, step: jax.Array, demos: gcl.DemoData | None = None
+                  ) -> TrainState:
         env, cfg = self.env, self.config
         e = cfg.train.num_envs
-        key, k_act, k_env, k_reset, k_update = jax.random.split(state.key, 5)
+        key, k_act, k_env, k_reset, k_update, k_reward = jax.random.split(state.key, 6)
         scaled = state.scaler.apply(state.obs)
         value, mean, std = self.network.apply(state.policy_params, scaled)
         action = distributions.sample(self.policy.kind, k_act, mean, std, self.policy.low, self.policy.high)
@@ -140,7 +218,8 @@ class Trainer:
         done = terminated | truncated
         next_scaled = state.scaler.apply(next_obs)
         final_value = self.network.apply(state.policy_params, next_scaled)[0]  # V of the real final state
-        mem = replay.insert(state.replay, scaled, action, mean, std, reward, value, terminated, truncated,
+        stored_reward = self._replay_reward(state, scaled, action, reward)
+        mem = replay.insert(state.replay, scaled, action, mean, std, stored_reward, value, terminated, truncated,
                             next_scaled, final_value)
         tracker, metrics = self._track(state.episodes, state.metrics, reward, info, done)
 
@@ -153,6 +232,10 @@ class Trainer:
                               key=key, env_steps=state.env_steps + e)
         first = self.first_ready_iteration()
         state = jax.lax.cond(step == first, self._fit_scaler, lambda s, h: s, state, hp)
+        if self.learns_reward:
+            state = jax.lax.cond(step == first, lambda s: self._start_gcl(s, hp, step, demos), lambda s: s, state)
+            state = jax.lax.cond(self.reward_due(step), lambda s: self._reward_update(s, hp, k_reward, step, demos),
+                                 lambda s: s, state)
         before = self.updates_before(step)
         every = cfg.replay.refresh_every
         refresh_due = (before + self.updates_per_iteration) // every != before // every
@@ -177,15 +260,76 @@ class Trainer:
     def _value_fn(self, params):
         return lambda obs: self.network.apply(params, obs)[0]
 
-    def _fit_scaler(self, state: TrainState, hp: vracer.HParams) -> TrainState:
+    def _fit_scaler(self, state: TrainState, hp: HParams) -> TrainState:
         """Once: moments over replay, rescale replay in place; later observations use them too."""
         mean, std = replay.observation_moments(state.replay)
         mem = replay.rescale(state.replay, mean, std)
         mem = replay.refresh_final_values(mem, self._value_fn(state.policy_params))
         return state.replace(replay=mem, scaler=Scaler(mean=mean, std=std, fitted=jnp.bool_(True)))
 
-    def _learn(self, state: TrainState, hp: vracer.HParams, key: jax.Array, refresh_due: jax.Array) -> TrainState:
+    # -- reward learning (GCL)
+    def _rescale(self, state: TrainState):
+        return state.scaler.apply
+
+    def _controller_fn(self, controller: gcl.Controller):
+        return gcl.controller_log_prob(controller, self.policy.kind, self.policy.low, self.policy.high)
+
+    def _insert_episode(self, state: TrainState, episodes: replay.Episodes, i, step, demos) -> TrainState:
+        """Background insert of found episode i (a no-op when there is none)."""
+        t = self.env.episode_length
+        obs, action = replay.episode_steps(state.replay, episodes.start[i], episodes.env[i], t)
+        inserted = gcl.insert(state.gcl, obs, action, episodes.length[i], state.policy_params, step,
+                              self._policy_log_prob, self._controller_fn(state.gcl.controller), demos,
+                              self._rescale(state))
+        keep = episodes.valid[i]
+        merged = jax.tree_util.tree_map(lambda new, old: jnp.where(keep, new, old), inserted, state.gcl)
+        return state.replace(gcl=merged)
+
+    def _start_gcl(self, state: TrainState, hp: HParams, step, demos: gcl.DemoData) -> TrainState:
+        """Once replay is ready (scaler fitted): fit the controller on the rescaled demonstrations,
+        seed the background set with the newest episodes in replay, make replay rewards current."""
+        rescale = self._rescale(state)
+        t = demos.obs.shape[1]
+        mask = jnp.broadcast_to((jnp.arange(t)[None, :] < demos.length[:, None])[:, :, None], demos.obs.shape[:3])
+        d, a = demos.obs.shape[-1], demos.action.shape[-1]
+        controller = gcl.fit_controller(rescale(demos.obs).reshape(-1, d), demos.action.reshape(-1, a),
+                                        mask.reshape(-1))
+        demo_row = gcl.demo_columns(self._controller_fn(controller), demos, rescale)
+        g = state.gcl.replace(controller=controller, log_q=state.gcl.log_q.at[0, :demo_row.shape[0]].set(demo_row))
+        state = state.replace(gcl=g)
+        slots = self.background_slots
+        episodes = replay.finished_episodes(state.replay, slots)
+        # Oldest of the found episodes first, so that the FIFO later evicts the oldest.
+        state = jax.lax.fori_loop(0, slots, lambda j, s: self._insert_episode(s, episodes, slots - 1 - j, step, demos),
+                                  state)
+        return self._refresh_rewards(state, hp)
+
+    def _refresh_rewards(self, state: TrainState, hp: HParams) -> TrainState:
+        """Every replay reward (all entries, all agents) from the current reward network, then the
+        V-tbc targets from them: O(capacity), once per reward update."""
+        params = state.gcl.params
+        rows = min(self.config.gcl.refresh_chunk, state.replay.rows)
+        rewards = jax.lax.map(lambda x: self.reward_fn(params, *x), (state.replay.obs, state.replay.action),
+                              batch_size=rows)
+        mem = replay.set_rewards(state.replay, rewards)
+        mem = replay.refresh_final_values(mem, self._value_fn(state.policy_params))
+        return state.replace(replay=replay.refresh_vtbc(mem, hp.vracer.gamma))
+
+    def _reward_update(self, state: TrainState, hp: HParams, key: jax.Array, step, demos) -> TrainState:
+        cfg = self.config.gcl
+        newest = replay.finished_episodes(state.replay, 1)
+        fresh = newest.valid & (step - newest.age > state.gcl.background.last_insert_step)
+        state = self._insert_episode(state, newest.replace(valid=fresh), 0, step, demos)
+        g, stats = gcl.update(state.gcl, key, hp.gcl, self.reward_fn, self.reward_optimizer, demos,
+                              self._rescale(state), cfg.demo_batch, cfg.background_batch, cfg.pooling)
+        m = state.metrics
+        metrics = m.replace(reward={k: m.reward[k] + stats[k] for k in REWARD_STATS},
+                            reward_updates=m.reward_updates + 1)
+        return self._refresh_rewards(state.replace(gcl=g, metrics=metrics), hp)
+
+    def _learn(self, state: TrainState, hp: HParams, key: jax.Array, refresh_due: jax.Array) -> TrainState:
         cfg = self.config
+        hp = hp.vracer
 
         def one_update(i, carry):
             params, opt, mem, refer, loss = carry
@@ -207,13 +351,18 @@ class Trainer:
         return state.replace(policy_params=params, policy_opt=opt, replay=mem, refer=refer, metrics=metrics)
 
     # -- chunks
-    def advance(self, states: TrainState, hp: vracer.HParams, step: jax.Array, num_iterations: int):
+    def advance(self, states: TrainState, hp: HParams, step: jax.Array, num_iterations: int,
+                demos: gcl.DemoData | None = None):
         """Run `num_iterations` iterations of seed-batched `states` (leading seed axis) in one
         lax.scan, starting at iteration index `step`; return the states (metric sums reset) and
-        the per-seed summary of the metrics accumulated during the chunk."""
+        the per-seed summary of the metrics accumulated during the chunk. `demos` (shared by all
+        seeds) is required when the reward is learned."""
+        if self.learns_reward and demos is None:
+            raise ValueError("a GCL trainer needs the demonstrations: advance(..., demos=trainer.demo_data())")
+
         def body(carry, _):
             states, i = carry
-            states = jax.vmap(lambda s: self.iteration(s, hp, i))(states)
+            states = jax.vmap(lambda s: self.iteration(s, hp, i, demos))(states)
             return (states, i + 1), None
 
         (states, _), _ = jax.lax.scan(body, (states, jnp.asarray(step, jnp.int32)), None, length=num_iterations)
@@ -231,6 +380,11 @@ class Trainer:
                "loss": jnp.where(m.updates > 0, m.loss / jnp.maximum(m.updates, 1), jnp.nan),
                "replay_size": state.replay.size * self.config.train.num_envs}
         out.update({k: per_episode(v) for k, v in m.info.items()})
+        if state.gcl is not None:
+            per_update = lambda x: jnp.where(m.reward_updates > 0, x / jnp.maximum(m.reward_updates, 1), jnp.nan)  # noqa: E731
+            out.update({k: per_update(m.reward[k]) for k in REWARD_STATS})
+            out["reward_updates"] = state.gcl.num_updates
+            out["background_episodes"] = state.gcl.background.filled
         return out
 
 
@@ -246,8 +400,33 @@ def make_train(config: Config) -> Trainer:
     policy = vracer.Policy(apply=network.apply, kind=v.distribution, low=env.action_low, high=env.action_high)
     updates = max(1, int(round(config.train.updates_per_step * config.train.num_envs)))
     info_keys = ("rotation", "polarization") if config.env.name == "swarm" else ()
+    demos = load_demo_data(config, env) if config.gcl.enabled else None
+    frozen = None
+    if config.reward.from_run is not None:
+        from imarl_jax import checkpoint
+        frozen = checkpoint.load_frozen_reward(config.reward.from_run, config.reward.seed, config.reward.step,
+                                               env=env)
     return Trainer(config=config, env=env, network=network, policy=policy,
-                   optimizer=vracer.make_optimizer(v), updates_per_iteration=updates, info_keys=info_keys)
+                   optimizer=vracer.make_optimizer(v), updates_per_iteration=updates, info_keys=info_keys,
+                   reward_network=make_reward_network(config), reward_optimizer=gcl.make_optimizer(config.gcl),
+                   frozen_reward=frozen, demos=demos)
+
+
+def make_reward_network(config: Config) -> networks.Reward:
+    n = config.networks
+    return networks.Reward(widths=(n.reward_width,) * n.reward_depth, output_scale=n.output_scale)
+
+
+def load_demo_data(config: Config, env) -> gcl.DemoData:
+    """The configured demonstrations, checked against the environment (a bad file: one-line error)."""
+    from imarl_jax import demos as demos_lib
+    path = config.gcl.demos
+    data = demos_lib.load(path, env_name=config.env.name, obs_dim=env.obs_dim, act_dim=env.act_dim,
+                          num_agents=env.num_agents)
+    if data.obs.shape[1] != env.episode_length:
+        raise demos_lib.DemoFileError(f"{path}: episodes have {data.obs.shape[1]} steps, the environment "
+                                      f"{env.episode_length} (env.episode_length)")
+    return gcl.DemoData(obs=data.obs, action=data.actions, length=data.lengths)
 
 
 # ----------------------------------------------------------------------------- the run loop
@@ -263,9 +442,27 @@ def init_states(trainer: Trainer, seeds: Sequence[int]) -> TrainState:
 
 
 def make_advance(trainer: Trainer, num_iterations: int):
-    """jit of one chunk over seed-batched states: `advance(states, hparams, step)`. The states'
-    buffers are donated (replay is large)."""
-    return jax.jit(lambda s, h, step: trainer.advance(s, h, step, num_iterations), donate_argnums=(0,))
+    """jit of one chunk over seed-batched states: `advance(states, hparams, step[, demos])`. The
+    states' buffers are donated (replay is large); the demonstrations are an argument, not a
+    constant baked into the program."""
+    return jax.jit(lambda s, h, step, demos=None: trainer.advance(s, h, step, num_iterations, demos),
+                   donate_argnums=(0,))
+
+
+def ensure_demos(config: Config, echo=print) -> None:
+    """Generate the configured swarm demonstrations if the file does not exist yet."""
+    g = config.gcl
+    if not g.enabled or os.path.exists(g.demos):
+        return
+    from envs.schema import ConfigError
+    from imarl_jax import demos as demos_lib
+    if config.env.name != "swarm":
+        raise ConfigError(f"gcl.demos: {g.demos} not found; record it first with "
+                          f"python -m imarl_jax.demos from-run --run RUN --out {g.demos}")
+    options = {k: v for k, v in dataclasses.asdict(config.env.params).items()}
+    echo(f"generating {g.demo_episodes} demonstrations (rotation > {g.demo_min_rotation}) into {g.demos}")
+    demos_lib.make_swarm_demos(g.demos, num=g.demo_episodes, min_rotation=g.demo_min_rotation, seed=g.demo_seed,
+                               env_options=options, progress=config.train.progress)
 
 
 def _finite(tree) -> bool:
@@ -277,17 +474,32 @@ class NonFiniteError(RuntimeError):
     pass
 
 
+def _non_finite(state: TrainState, rows: list[dict]) -> str | None:
+    """What went non-finite, if anything: checked between chunks, before a checkpoint is written."""
+    if not _finite(state.policy_params) or not all(np.isfinite(r["loss"]) for r in rows if r["loss"] is not None):
+        return "policy"
+    if state.gcl is not None and not _finite(state.gcl.params):
+        return "reward network"
+    return None
+
+
 def run(config: Config, out_dir: str, num_seeds: int = 1, resume: bool = False, progress: bool | None = None,
-        echo=print) -> dict:
-    """Train (or resume) a run directory; returns the summary dict that is also written to disk."""
+        echo=print, time_limit_s: float | None = None) -> dict:
+    """Train (or resume) a run directory; returns the summary dict that is also written to disk.
+
+    With `time_limit_s` the run stops after the first chunk that ends past the limit, with a
+    checkpoint, so that `--resume` continues it (jobs with a wall-clock allowance)."""
     from imarl_jax import checkpoint, metrics as metrics_lib
 
+    ensure_demos(config, echo)
     trainer = make_train(config)
+    demos = trainer.demo_data()
     tc = config.train
     e = tc.num_envs
     os.makedirs(out_dir, exist_ok=True)
     if resume:
         _, state, seeds = checkpoint.restore(out_dir, trainer=trainer)
+        save_config(config, os.path.join(out_dir, "config.yaml"))  # e.g. a raised train.total_steps
     else:
         save_config(config, os.path.join(out_dir, "config.yaml"))
         seeds = seeds_of(config, num_seeds)
@@ -310,7 +522,7 @@ def run(config: Config, out_dir: str, num_seeds: int = 1, resume: bool = False, 
         n = min(chunk, total_iterations - done_iterations)
         if n not in advances:
             advances[n] = make_advance(trainer, n)
-        state, chunk_metrics = advances[n](state, hp, jnp.int32(done_iterations))
+        state, chunk_metrics = advances[n](state, hp, jnp.int32(done_iterations), demos)
         chunk_metrics = jax.device_get(chunk_metrics)
         done_iterations += n
         env_steps = done_iterations * e
@@ -318,18 +530,25 @@ def run(config: Config, out_dir: str, num_seeds: int = 1, resume: bool = False, 
         summary_rows = rows
         bar.update(n * e)
         bar.set_postfix(metrics_lib.postfix(rows))
-        if not _finite(state.policy_params) or not all(np.isfinite(r["loss"]) for r in rows if r["loss"] is not None):
+        bad = _non_finite(state, rows)
+        if bad:
             bar.close()
             logger.close()
             where = f"checkpoint at step {last_good}" if last_good is not None else "no checkpoint yet"
-            raise NonFiniteError(f"NaN or infinity in the policy at env step {env_steps}; training stopped; "
+            raise NonFiniteError(f"NaN or infinity in the {bad} at env step {env_steps}; training stopped; "
                                  f"last good {where} in {os.path.join(out_dir, 'checkpoints')}")
-        if env_steps - last_checkpoint >= tc.checkpoint_every or done_iterations >= total_iterations:
+        out_of_time = time_limit_s is not None and time.time() - start_wall > time_limit_s
+        if (env_steps - last_checkpoint >= tc.checkpoint_every or done_iterations >= total_iterations
+                or out_of_time):
             checkpoint.save(out_dir, state, env_steps, keep=tc.keep_checkpoints)
+            checkpoint.save_export(out_dir, state, env_steps, seeds)
             last_checkpoint, last_good = env_steps, env_steps
+        if out_of_time:
+            break
     bar.close()
     logger.close()
     summary = {"run_dir": out_dir, "seeds": seeds, "env_steps": int(done_iterations * e),
+               "finished": done_iterations >= total_iterations,
                "wall_time_s": time.time() - start_wall, "backend": jax.default_backend(),
                "device": getattr(jax.devices()[0], "device_kind", "cpu"),
                "final": summary_rows, "checkpoint": checkpoint.latest_step(out_dir)}
@@ -345,11 +564,15 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--seeds", type=int, default=1, help="seeds train.seed .. train.seed+S-1, vmapped")
     parser.add_argument("--out", default=None, help="run directory (default runs/<config name>)")
     parser.add_argument("--resume", default=None, metavar="RUN_DIR", help="continue a run from its last checkpoint")
+    parser.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
+                        help="checkpoint and stop after the chunk that passes this wall time (resume later)")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
     from envs.schema import ConfigError
     if args.seeds < 1:
         raise ConfigError(f"--seeds: {args.seeds} is out of range; must be >= 1")
+    if args.time_limit is not None and args.time_limit <= 0:
+        raise ConfigError(f"--time-limit: {args.time_limit} is out of range; must be > 0")
     if args.resume:
         config = load_config(os.path.join(args.resume, "config.yaml"), args.set)
         out = args.resume
@@ -359,14 +582,23 @@ def main(argv: Sequence[str] | None = None) -> None:
         out = args.out or os.path.join("runs", name)
     try:
         summary = run(config, out, num_seeds=args.seeds, resume=bool(args.resume),
-                      progress=False if args.no_progress else None)
+                      progress=False if args.no_progress else None, time_limit_s=args.time_limit)
     except NonFiniteError as err:
         print(f"error: {err}", file=sys.stderr)
         raise SystemExit(1) from None
     last = summary["final"]
-    print(json.dumps({"run_dir": out, "env_steps": summary["env_steps"], "wall_time_s": round(summary["wall_time_s"], 1),
-                      "episode_return": [r["episode_return"] for r in last],
-                      **({"rotation": [r.get("rotation") for r in last]} if last and "rotation" in last[0] else {})}))
+    fields = ["episode_return", "rotation", "demo_return", "background_return"]
+    reached = {k: [r.get(k) for r in last] for k in fields if last and k in last[0]}
+    state_word = "finished" if summary["finished"] else "stopped at the time limit (continue with --resume)"
+    print(f"{state_word}: {summary['env_steps']} environment steps in {summary['wall_time_s']:.0f} s; last interval "
+          + ", ".join(f"{k} {_fmt(v)}" for k, v in reached.items())
+          + f"\nfiles: {out}/ (config.yaml, metrics.jsonl, summary.json, export.npz, checkpoints/)", file=sys.stderr)
+    print(json.dumps({"run_dir": out, "env_steps": summary["env_steps"], "finished": summary["finished"],
+                      "wall_time_s": round(summary["wall_time_s"], 1), **reached}))
+
+
+def _fmt(values) -> str:
+    return "/".join("nan" if v is None or not np.isfinite(v) else f"{v:.3g}" for v in values)
 
 
 main = cli_main(main)

@@ -1,0 +1,320 @@
+"""Guided cost learning (Finn et al. 2016) for IMARL, SPEC 5.
+
+Objects, all pure pytrees that live in the training state:
+- `Controller`: the linear-Gaussian demonstration controller, a ~ N([1, s] W, sigma), fitted once
+  by least squares on the (rescaled) demonstrations; its density is the policy's clipped normal.
+- `BackgroundSet`: a FIFO ring of episodes (each N per-agent trajectories of T steps) with the
+  policy snapshot that generated it. The set of 512 trajectories is `512 // N` episode slots.
+- `log_q` cache [1 + S, J]: log q_k(tau_j) = sum_t log pi_k(a_t | s_t) for every distribution k
+  (row 0 the controller, row 1 + s the snapshot of slot s) and every trajectory j (the K*N
+  demonstration trajectories first, then slot s agent n at column K*N + s*N + n). An insert
+  recomputes one row and one block of N columns: O(pool), not O(pool^2).
+
+One reward update samples M1 demonstration and M2 background trajectories and ascends
+    L = mean_demo R(tau_i) - log( 1/(M1+M2) sum_j w_j exp(R(tau_j)) ),  R(tau) = sum_{t<T} r(s_t, a_t)
+with inverse-linear pooling weights log w_j = -logsumexp_k(log alpha_k + log q_k(tau_j)), all in
+log space (R reaches +-500 and log q reaches -1e4: an exp before the logsumexp would overflow).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from imarl_jax import distributions
+
+
+@struct.dataclass
+class HParams:
+    """Traced reward-learning hyper-parameters (a sweep over them is a vmap)."""
+    learning_rate: jax.Array
+
+    @classmethod
+    def from_config(cls, gcl_config) -> "HParams":
+        return cls(learning_rate=jnp.asarray(gcl_config.learning_rate, jnp.float32))
+
+
+@struct.dataclass
+class DemoData:
+    """Demonstrations as given (raw observations; rescaled on the fly with the run's scaler)."""
+    obs: jax.Array      # [K, T, N, D]
+    action: jax.Array   # [K, T, N, A]
+    length: jax.Array   # [K] int32: valid steps of each episode
+
+    @property
+    def num_trajectories(self) -> int:
+        return self.obs.shape[0] * self.obs.shape[2]
+
+
+@struct.dataclass
+class LearnedReward:
+    """A learned reward as a function of raw observations: the observation scaling of the run that
+    learned it travels with it (reward transfer, analysis)."""
+    params: Any
+    mean: jax.Array
+    std: jax.Array
+    network: Any = struct.field(pytree_node=False)   # networks.Reward
+    state_action: bool = struct.field(pytree_node=False)
+
+    def __call__(self, raw_obs: jax.Array, action: jax.Array) -> jax.Array:
+        """r(s, a) of observations [..., D] (and actions [..., A]) -> [...]."""
+        x = (raw_obs - self.mean) / self.std
+        if self.state_action:
+            x = jnp.concatenate([x, action], axis=-1)
+        return self.network.apply(self.params, x)
+
+    def returns(self, obs: jax.Array, action: jax.Array, length: jax.Array | None = None) -> jax.Array:
+        """R(tau) of every agent-trajectory of episodes [K, T, N, ...] -> [K, N] (all valid steps)."""
+        rewards = self(obs, action)                                    # [K, T, N]
+        if length is None:
+            return jnp.sum(rewards, axis=1)
+        return jax.vmap(trajectory_sum)(rewards, length)
+
+
+@struct.dataclass
+class Controller:
+    weights: jax.Array  # [D + 1, A]
+    std: jax.Array      # [A]
+
+    def mean(self, obs: jax.Array) -> jax.Array:
+        return obs @ self.weights[1:] + self.weights[0]
+
+
+@struct.dataclass
+class BackgroundSet:
+    obs: jax.Array         # [S, T, N, D] rescaled
+    action: jax.Array      # [S, T, N, A]
+    length: jax.Array      # [S] int32 (0: empty slot)
+    snapshots: Any         # policy params with a leading [S] axis
+    cursor: jax.Array      # int32: next slot to overwrite
+    filled: jax.Array      # int32: occupied slots
+    last_insert_step: jax.Array  # int32: iteration of the last insert (no episode goes in twice)
+
+    @property
+    def slots(self) -> int:
+        return self.length.shape[0]
+
+
+@struct.dataclass
+class GCLState:
+    params: Any
+    opt_state: Any
+    controller: Controller
+    background: BackgroundSet
+    log_q: jax.Array       # [1 + S, K*N + S*N]
+    num_updates: jax.Array
+
+
+@struct.dataclass
+class Batch:
+    """The M1 + M2 trajectories of one reward update, demonstrations first."""
+    obs: jax.Array      # [M, T, D]
+    action: jax.Array   # [M, T, A]
+    mask: jax.Array     # [M, T] bool: step within the trajectory's length
+    columns: jax.Array  # [M] int32: the trajectories' columns of the cache
+    slots: jax.Array    # [M2] int32: the background trajectories' slots
+
+
+# ----------------------------------------------------------------------------- controller
+
+
+def fit_controller(obs: jax.Array, action: jax.Array, mask: jax.Array, ridge: float = 1e-6) -> Controller:
+    """Per action dimension, least squares of a on [1, s] over the masked rows (obs [M, D],
+    action [M, A], mask [M]); sigma is the residual std. A tiny ridge keeps constant features
+    (which rescaling maps to 0) from making the normal equations singular."""
+    w = mask.astype(jnp.float32)[:, None]
+    x = jnp.concatenate([jnp.ones_like(obs[:, :1]), obs], axis=1) * w
+    xtx = x.T @ x
+    scale = jnp.trace(xtx) / xtx.shape[0]
+    weights = jnp.linalg.solve(xtx + ridge * scale * jnp.eye(xtx.shape[0]), x.T @ (action * w))
+    residual = (action - x @ weights) * w
+    std = jnp.sqrt(jnp.sum(residual ** 2, axis=0) / jnp.maximum(jnp.sum(w), 1.0))
+    return Controller(weights=weights, std=jnp.maximum(std, 1e-6))
+
+
+# ----------------------------------------------------------------------------- trajectory densities
+
+# `log_prob_fn(params, obs [..., D], action [..., A]) -> [...]` is the per-step log-density of a
+# policy snapshot; the controller has its own (`controller_log_prob`).
+
+
+def controller_log_prob(controller: Controller, kind: str, low: float, high: float):
+    def fn(obs, action):
+        mean = controller.mean(obs)
+        return distributions.log_prob(kind, action, mean, jnp.broadcast_to(controller.std, mean.shape), low, high)
+    return fn
+
+
+def trajectory_sum(per_step: jax.Array, length: jax.Array) -> jax.Array:
+    """Sum over the first `length` steps of axis 0 ([T, ...] -> [...]): all T steps count."""
+    mask = jnp.arange(per_step.shape[0]) < length
+    return jnp.sum(jnp.where(mask.reshape((-1,) + (1,) * (per_step.ndim - 1)), per_step, 0.0), axis=0)
+
+
+def episode_log_q(step_log_prob: Callable, obs: jax.Array, action: jax.Array, length: jax.Array) -> jax.Array:
+    """log q(tau) of the N agent-trajectories of one episode (obs [T, N, D]) -> [N]."""
+    return trajectory_sum(step_log_prob(obs, action), length)
+
+
+def demo_columns(step_log_prob: Callable, demos: DemoData, rescale: Callable) -> jax.Array:
+    """log q of every demonstration trajectory -> [K*N] (episode-major), one episode at a time."""
+    def one(episode):
+        obs, action, length = episode
+        return episode_log_q(step_log_prob, rescale(obs), action, length)
+    return jax.lax.map(one, (demos.obs, demos.action, demos.length)).reshape(-1)
+
+
+# ----------------------------------------------------------------------------- background set and cache
+
+
+def init_background(slots: int, steps: int, agents: int, obs_dim: int, act_dim: int, params) -> BackgroundSet:
+    return BackgroundSet(
+        obs=jnp.zeros((slots, steps, agents, obs_dim), jnp.float32),
+        action=jnp.zeros((slots, steps, agents, act_dim), jnp.float32),
+        length=jnp.zeros((slots,), jnp.int32),
+        snapshots=jax.tree_util.tree_map(lambda p: jnp.zeros((slots,) + p.shape, p.dtype), params),
+        cursor=jnp.int32(0), filled=jnp.int32(0), last_insert_step=jnp.int32(-1))
+
+
+def insert(state: GCLState, obs: jax.Array, action: jax.Array, length: jax.Array, snapshot, step: jax.Array,
+           log_prob_fn: Callable, controller_fn: Callable, demos: DemoData, rescale: Callable) -> GCLState:
+    """Put one episode (obs [T, N, D] rescaled) and its policy snapshot into the oldest slot, then
+    recompute that slot's cache row (the snapshot on every trajectory) and its N columns (every
+    distribution on the new trajectories)."""
+    bg = state.background
+    slot = bg.cursor
+    n = obs.shape[1]
+    put = lambda array, value: array.at[slot].set(value)  # noqa: E731
+    bg = bg.replace(obs=put(bg.obs, obs), action=put(bg.action, action), length=put(bg.length, length),
+                    snapshots=jax.tree_util.tree_map(put, bg.snapshots, snapshot),
+                    cursor=(slot + 1) % bg.slots, filled=jnp.minimum(bg.filled + 1, bg.slots),
+                    last_insert_step=jnp.asarray(step, jnp.int32))
+    snapshot_fn = lambda o, a: log_prob_fn(snapshot, o, a)  # noqa: E731
+    # Row: the new snapshot on the demonstrations and on every background slot (empty ones too:
+    # their columns are never sampled).
+    row_demo = demo_columns(snapshot_fn, demos, rescale)
+    row_background = jax.lax.map(lambda ep: episode_log_q(snapshot_fn, *ep), (bg.obs, bg.action, bg.length))
+    row = jnp.concatenate([row_demo, row_background.reshape(-1)])
+    # Columns: the controller and every snapshot (the new one included) on the new trajectories.
+    column_controller = episode_log_q(controller_fn, obs, action, length)
+    column_snapshots = jax.lax.map(lambda p: episode_log_q(lambda o, a: log_prob_fn(p, o, a), obs, action, length),
+                                   bg.snapshots)
+    columns = jnp.concatenate([column_controller[None], column_snapshots], axis=0)   # [1 + S, N]
+    log_q = state.log_q.at[1 + slot].set(row)
+    start = demos.num_trajectories + slot * n
+    log_q = jax.lax.dynamic_update_slice(log_q, columns, (0, start))
+    return state.replace(background=bg, log_q=log_q)
+
+
+def full_log_q(log_prob_fn: Callable, controller_fn: Callable, background: BackgroundSet, demos: DemoData,
+               rescale: Callable) -> jax.Array:
+    """The whole cache from scratch: O(pool^2), for tests and for checking the incremental one."""
+    def row(step_fn):
+        demo = demo_columns(step_fn, demos, rescale)
+        bg = jax.lax.map(lambda ep: episode_log_q(step_fn, *ep), (background.obs, background.action,
+                                                                  background.length))
+        return jnp.concatenate([demo, bg.reshape(-1)])
+    rows = [row(controller_fn)]
+    rows += [row(lambda o, a, s=s: log_prob_fn(jax.tree_util.tree_map(lambda p: p[s], background.snapshots), o, a))
+             for s in range(background.slots)]
+    return jnp.stack(rows)
+
+
+# ----------------------------------------------------------------------------- importance weights
+
+
+def pool_log_alpha(filled: jax.Array, slots: int, demo_batch: int, background_batch: int) -> jax.Array:
+    """log alpha_k over the whole pool [1 + S]: the controller draws M1/(M1+M2) of a minibatch, each
+    of the `filled` snapshots (N trajectories each, sampled uniformly) (M2/(M1+M2)) / filled."""
+    m = demo_batch + background_batch
+    occupied = jnp.arange(slots) < filled
+    snapshot = math.log(background_batch / m) - jnp.log(jnp.maximum(filled, 1).astype(jnp.float32))
+    return jnp.concatenate([jnp.array([math.log(demo_batch / m)], jnp.float32),
+                            jnp.where(occupied, snapshot, -jnp.inf)])
+
+
+def log_weights(log_q: jax.Array, batch: Batch, filled: jax.Array, demo_batch: int, background_batch: int,
+                pooling: str) -> jax.Array:
+    """log w_j = -logsumexp_k(log alpha_k + log q_k(tau_j)) for the M sampled trajectories.
+
+    pooling "full": every distribution in the pool (SPEC 5). "minibatch": as the reference code,
+    only the controller (alpha M1/(M1+M2)) and the policies of the sampled background trajectories
+    (1/(M1+M2) each, duplicates counted)."""
+    sampled = log_q[:, batch.columns]                                   # [1 + S, M]
+    if pooling == "full":
+        log_alpha = pool_log_alpha(filled, log_q.shape[0] - 1, demo_batch, background_batch)
+        return -jax.nn.logsumexp(log_alpha[:, None] + sampled, axis=0)
+    if pooling == "minibatch":
+        m = demo_batch + background_batch
+        rows = jnp.concatenate([jnp.zeros((1,), jnp.int32), 1 + batch.slots])
+        log_alpha = jnp.concatenate([jnp.array([math.log(demo_batch / m)]),
+                                     jnp.full((background_batch,), -math.log(m))])
+        return -jax.nn.logsumexp(log_alpha[:, None] + sampled[rows], axis=0)
+    raise ValueError(f"unknown pooling {pooling!r}")
+
+
+def effective_sample_size(log_w: jax.Array) -> jax.Array:
+    """(sum w)^2 / sum w^2, in log space."""
+    return jnp.exp(2.0 * jax.nn.logsumexp(log_w) - jax.nn.logsumexp(2.0 * log_w))
+
+
+# ----------------------------------------------------------------------------- the objective and the update
+
+
+def sample_batch(key: jax.Array, demos: DemoData, background: BackgroundSet, demo_batch: int,
+                 background_batch: int, rescale: Callable) -> Batch:
+    k_demo, k_slot, k_agent = jax.random.split(key, 3)
+    n = demos.obs.shape[2]
+    demo_cols = jax.random.randint(k_demo, (demo_batch,), 0, demos.num_trajectories)
+    episode, agent = demo_cols // n, demo_cols % n
+    slots = jax.random.randint(k_slot, (background_batch,), 0, jnp.maximum(background.filled, 1))
+    bg_agent = jax.random.randint(k_agent, (background_batch,), 0, n)
+    t = background.obs.shape[1]
+    steps = jnp.arange(t)
+    obs = jnp.concatenate([rescale(demos.obs[episode, :, agent]), background.obs[slots, :, bg_agent]])
+    action = jnp.concatenate([demos.action[episode, :, agent], background.action[slots, :, bg_agent]])
+    length = jnp.concatenate([demos.length[episode], background.length[slots]])
+    columns = jnp.concatenate([demo_cols, demos.num_trajectories + slots * n + bg_agent])
+    return Batch(obs=obs, action=action, mask=steps[None, :] < length[:, None], columns=columns, slots=slots)
+
+
+def trajectory_returns(reward_fn: Callable, params, batch: Batch) -> jax.Array:
+    """R(tau) = sum over every valid step of r(s_t, a_t) -> [M]."""
+    rewards = reward_fn(params, batch.obs, batch.action)                # [M, T]
+    return jnp.sum(jnp.where(batch.mask, rewards, 0.0), axis=1)
+
+
+def objective(returns: jax.Array, log_w: jax.Array, demo_batch: int) -> tuple[jax.Array, jax.Array]:
+    """(L, log Z estimate): L = mean_demo R - log Z, log Z = logsumexp_j(log w_j + R_j) - log M."""
+    log_z = jax.nn.logsumexp(log_w + returns) - math.log(returns.shape[0])
+    return jnp.mean(returns[:demo_batch]) - log_z, log_z
+
+
+def update(state: GCLState, key: jax.Array, hp: HParams, reward_fn: Callable, optimizer: optax.GradientTransformation,
+           demos: DemoData, rescale: Callable, demo_batch: int, background_batch: int, pooling: str):
+    """One Adam ascent step on L; returns (state, stats)."""
+    batch = sample_batch(key, demos, state.background, demo_batch, background_batch, rescale)
+    log_w = log_weights(state.log_q, batch, state.background.filled, demo_batch, background_batch, pooling)
+
+    def loss_fn(params):
+        returns = trajectory_returns(reward_fn, params, batch)
+        value, log_z = objective(returns, log_w, demo_batch)
+        return -value, (returns, log_z)
+
+    (loss, (returns, log_z)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+    direction, opt_state = optimizer.update(grads, state.opt_state, state.params)
+    params = jax.tree_util.tree_map(lambda p, d: p - hp.learning_rate * d, state.params, direction)
+    stats = {"objective": -loss, "log_z": log_z, "ess": effective_sample_size(log_w),
+             "ess_z": effective_sample_size(log_w + returns),
+             "demo_return": jnp.mean(returns[:demo_batch]), "background_return": jnp.mean(returns[demo_batch:])}
+    return state.replace(params=params, opt_state=opt_state, num_updates=state.num_updates + 1), stats
+
+
+def make_optimizer(config) -> optax.GradientTransformation:
+    """Adam's direction; the traced learning rate is applied by `update`."""
+    return optax.scale_by_adam(b1=config.adam_b1, b2=config.adam_b2, eps=config.adam_eps)

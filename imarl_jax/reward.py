@@ -1,0 +1,61 @@
+"""Evaluate a learned reward from a run on any observations and actions.
+
+    model = reward.load("runs/swarm_irl", seed=0)     # a gcl.LearnedReward
+    r = model(obs, actions)                             # raw observations [..., D] -> rewards [...]
+    R = model.returns(obs, actions)                     # episodes [K, T, N, ...] -> returns [K, N]
+
+    python -m imarl_jax.reward --run runs/NAME [--seed i] [--step S] --demos FILE.npz [--out rewards.npz]
+
+The CLI reads any file in the demonstration format (`obs`, `actions`, optional `lengths`) and
+prints a JSON summary of the per-agent returns under the learned reward; `--out` also saves the
+per-step rewards [K, T, N]. It works on the light export, so a run trained on a GPU can be
+evaluated on a CPU.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from typing import Sequence
+
+import numpy as np
+
+from imarl_jax import checkpoint, gcl
+from imarl_jax.config import cli_main
+
+
+def load(run_dir: str, seed: int = 0, step: int | None = None) -> gcl.LearnedReward:
+    """The learned reward of seed index `seed` (0-based, into the run's seeds)."""
+    return checkpoint.load_frozen_reward(run_dir, seed, step)
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m imarl_jax.reward", description=__doc__.split("\n")[0])
+    parser.add_argument("--run", required=True)
+    parser.add_argument("--seed", type=int, default=None, help="seed index (default: every seed of the run)")
+    parser.add_argument("--step", type=int, default=None, help="checkpoint step (default: the latest export)")
+    parser.add_argument("--demos", required=True, help="episodes in the demonstration file format")
+    parser.add_argument("--out", default=None, help="save per-step rewards [seeds, K, T, N] to this .npz")
+    args = parser.parse_args(argv)
+    from imarl_jax import demos as demos_lib
+    data = demos_lib.load(args.demos)
+    seeds = checkpoint.load_export(args.run, args.step)["meta"]["seeds"]
+    indices = range(len(seeds)) if args.seed is None else [args.seed]
+    per_agent, per_step = [], []
+    for i in indices:
+        model = load(args.run, i, args.step)
+        per_step.append(np.asarray(model(data.obs, data.actions)))
+        per_agent.append(np.asarray(model.returns(data.obs, data.actions, data.lengths)))
+    if args.out:
+        np.savez(args.out, rewards=np.stack(per_step), returns=np.stack(per_agent))
+    print(json.dumps({"run": args.run, "demos": args.demos, "episodes": int(data.obs.shape[0]),
+                      "seeds": [seeds[i] for i in indices],
+                      "return_per_agent": [float(r.mean()) for r in per_agent],
+                      "return_per_agent_std": [float(r.std()) for r in per_agent],
+                      **({"out": args.out} if args.out else {})}))
+
+
+main = cli_main(main)
+
+if __name__ == "__main__":
+    main()

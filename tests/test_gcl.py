@@ -1,0 +1,259 @@
+"""Guided cost learning: controller fit, log-q cache, importance weights, objective, replay episodes."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy import stats
+
+from imarl_jax import distributions, gcl, networks, replay
+
+LOW, HIGH = -1.0, 1.0
+KIND = "clipped_normal"
+T, N, D, A = 5, 2, 3, 1
+
+
+def _network():
+    return networks.PolicyValue(act_dim=A, action_low=LOW, action_high=HIGH, initial_std=0.3, widths=(4,),
+                                output_scale=1.0)
+
+
+def _log_prob_fn(net):
+    def fn(params, obs, action):
+        _, mean, std = net.apply(params, obs)
+        return distributions.log_prob(KIND, action, mean, std, LOW, HIGH)
+    return fn
+
+
+def _demos(key, k=3, t=T):
+    k1, k2 = jax.random.split(key)
+    obs = jax.random.normal(k1, (k, t, N, D))
+    action = jnp.clip(0.8 * jax.random.normal(k2, (k, t, N, A)), LOW, HIGH)
+    return gcl.DemoData(obs=obs, action=action, length=jnp.full((k,), t, jnp.int32))
+
+
+def _empty_state(net, params, demos, slots):
+    bg = gcl.init_background(slots, T, N, D, A, params)
+    columns = demos.num_trajectories + slots * N
+    controller = gcl.Controller(weights=jnp.asarray([[0.1], [0.3], [-0.2], [0.05]]), std=jnp.asarray([0.4]))
+    return gcl.GCLState(params=None, opt_state=None, controller=controller, background=bg,
+                        log_q=jnp.zeros((1 + slots, columns)), num_updates=jnp.int32(0))
+
+
+def _fill(state, net, demos, inserts, key, lengths=None):
+    log_prob = _log_prob_fn(net)
+    controller_fn = gcl.controller_log_prob(state.controller, KIND, LOW, HIGH)
+    rescale = lambda x: x  # noqa: E731
+    row0 = gcl.demo_columns(controller_fn, demos, rescale)
+    state = state.replace(log_q=state.log_q.at[0, :row0.shape[0]].set(row0))
+    for i in range(inserts):
+        key, k_p, k_o, k_a = jax.random.split(key, 4)
+        params = net.init(k_p, jnp.zeros((D,)))
+        obs = jax.random.normal(k_o, (T, N, D))
+        action = jnp.clip(0.8 * jax.random.normal(k_a, (T, N, A)), LOW, HIGH)
+        length = jnp.int32(T if lengths is None else lengths[i])
+        state = gcl.insert(state, obs, action, length, params, jnp.int32(i), log_prob, controller_fn, demos, rescale)
+    return state, log_prob, controller_fn
+
+
+# ----------------------------------------------------------------------------- controller
+
+
+def test_controller_fit_recovers_a_known_linear_controller_for_every_agent():
+    """Every agent's rows carry the intercept (the reference set it for agent 0 only)."""
+    rng = np.random.default_rng(0)
+    m, d, a = 6000, 4, 2
+    obs = rng.normal(size=(m, d)).astype(np.float32)
+    weights = rng.normal(size=(d + 1, a)).astype(np.float32)
+    noise = np.array([0.05, 0.2], np.float32)
+    action = weights[0] + obs @ weights[1:] + noise * rng.normal(size=(m, a)).astype(np.float32)
+    controller = gcl.fit_controller(jnp.asarray(obs), jnp.asarray(action), jnp.ones((m,), bool))
+    np.testing.assert_allclose(controller.weights, weights, atol=0.02)
+    np.testing.assert_allclose(controller.std, noise, rtol=0.05)
+    # Masked rows do not count: garbage in them changes nothing.
+    garbage = np.concatenate([action, 100 + np.zeros((500, a), np.float32)])
+    mask = np.concatenate([np.ones(m, bool), np.zeros(500, bool)])
+    padded = gcl.fit_controller(jnp.asarray(np.concatenate([obs, np.zeros((500, d), np.float32)])),
+                                jnp.asarray(garbage), jnp.asarray(mask))
+    np.testing.assert_allclose(padded.weights, controller.weights, atol=1e-4)
+
+
+def test_controller_fit_survives_constant_features():
+    obs = np.random.default_rng(1).normal(size=(200, 3)).astype(np.float32)
+    obs[:, 1] = 0.0  # a constant feature after rescaling
+    action = (0.5 + obs[:, :1]).astype(np.float32)
+    controller = gcl.fit_controller(jnp.asarray(obs), jnp.asarray(action), jnp.ones((200,), bool))
+    assert np.all(np.isfinite(controller.weights))
+    np.testing.assert_allclose(controller.weights[:, 0], [0.5, 1.0, 0.0, 0.0], atol=1e-3)
+
+
+# ----------------------------------------------------------------------------- cache
+
+
+def test_cache_after_many_fifo_inserts_equals_recomputation():
+    net = _network()
+    key = jax.random.PRNGKey(0)
+    demos = _demos(key)
+    params = net.init(key, jnp.zeros((D,)))
+    state = _empty_state(net, params, demos, slots=3)
+    state, log_prob, controller_fn = _fill(state, net, demos, inserts=8, key=jax.random.PRNGKey(1),
+                                           lengths=[5, 3, 5, 1, 4, 5, 2, 5])
+    assert int(state.background.filled) == 3 and int(state.background.cursor) == 8 % 3
+    full = gcl.full_log_q(log_prob, controller_fn, state.background, demos, lambda x: x)
+    np.testing.assert_allclose(state.log_q, full, rtol=1e-5, atol=1e-4)
+
+
+def test_trajectory_log_q_and_return_use_all_steps():
+    """T = 100 > 32: the reference summed only the first 32 steps of a trajectory."""
+    per_step = jnp.ones((100, 3))
+    np.testing.assert_allclose(gcl.trajectory_sum(per_step, jnp.int32(100)), [100.0] * 3)
+    np.testing.assert_allclose(gcl.trajectory_sum(per_step, jnp.int32(40)), [40.0] * 3)
+    batch = gcl.Batch(obs=jnp.ones((2, 100, 1)), action=jnp.zeros((2, 100, 1)),
+                      mask=jnp.arange(100)[None, :] < jnp.asarray([[100], [70]]),
+                      columns=jnp.zeros((2,), jnp.int32), slots=jnp.zeros((1,), jnp.int32))
+    returns = gcl.trajectory_returns(lambda p, o, a: 0.25 * o[..., 0], None, batch)
+    np.testing.assert_allclose(returns, [25.0, 17.5])
+
+
+# ----------------------------------------------------------------------------- importance weights
+
+
+def _clipped_density(a, mean, std):
+    """float64 density of the clipped normal: tail masses on the bounds, the pdf inside."""
+    if a <= LOW:
+        return stats.norm.cdf((LOW - mean) / std)
+    if a >= HIGH:
+        return stats.norm.sf((HIGH - mean) / std)
+    return stats.norm.pdf(a, mean, std)
+
+
+@pytest.mark.parametrize("pooling", ["full", "minibatch"])
+def test_importance_weights_against_explicit_density_products(pooling):
+    net = _network()
+    key = jax.random.PRNGKey(2)
+    demos = _demos(key, k=2)
+    state = _empty_state(net, net.init(key, jnp.zeros((D,))), demos, slots=3)
+    state, _, _ = _fill(state, net, demos, inserts=2, key=jax.random.PRNGKey(3))   # 2 of 3 slots filled
+    m1, m2 = 3, 2
+    batch = gcl.sample_batch(jax.random.PRNGKey(4), demos, state.background, m1, m2, lambda x: x)
+    log_w = gcl.log_weights(state.log_q, batch, state.background.filled, m1, m2, pooling)
+
+    bg = state.background
+    snapshots = [jax.tree_util.tree_map(lambda p, s=s: p[s], bg.snapshots) for s in range(2)]
+
+    def density(k, obs, action):  # product over steps of explicit float64 densities
+        if k == 0:
+            mean = np.asarray(state.controller.mean(obs), np.float64)[:, 0]
+            std = np.full(len(obs), float(state.controller.std[0]))
+        else:
+            _, mean, std = net.apply(snapshots[k - 1], obs)
+            mean, std = np.asarray(mean, np.float64)[:, 0], np.asarray(std, np.float64)[:, 0]
+        return np.prod([_clipped_density(float(action[t, 0]), mean[t], std[t]) for t in range(len(obs))])
+
+    if pooling == "full":
+        pool = [(0, m1 / (m1 + m2))] + [(k, m2 / (m1 + m2) / 2) for k in (1, 2)]
+    else:
+        pool = [(0, m1 / (m1 + m2))] + [(1 + int(s), 1 / (m1 + m2)) for s in batch.slots]
+    for j in range(m1 + m2):
+        obs, action = np.asarray(batch.obs[j]), np.asarray(batch.action[j])
+        mixture = sum(alpha * density(k, obs, action) for k, alpha in pool)
+        assert float(log_w[j]) == pytest.approx(-math.log(mixture), rel=1e-4, abs=1e-3)
+
+
+def test_weights_and_objective_do_not_overflow_at_extreme_scales():
+    """Returns of +-500 and log-probabilities of -1e4: any exp before a logsumexp would overflow."""
+    log_q = jnp.asarray([[-1e4, -9000.0, -1.2e4, -1e4], [-9500.0, -1e4, -1e4, -8000.0]])
+    batch = gcl.Batch(obs=jnp.zeros((4, 1, 1)), action=jnp.zeros((4, 1, 1)), mask=jnp.ones((4, 1), bool),
+                      columns=jnp.arange(4), slots=jnp.zeros((2,), jnp.int32))
+    log_w = gcl.log_weights(log_q, batch, jnp.int32(1), 2, 2, "full")
+    returns = jnp.asarray([500.0, 480.0, -500.0, 450.0])
+    value, log_z = gcl.objective(returns, log_w, 2)
+    assert np.all(np.isfinite(log_w)) and np.isfinite(value) and np.isfinite(log_z)
+    ref_w = -np.logaddexp(np.log(0.5) + np.asarray(log_q[0], np.float64), np.log(0.5) + np.asarray(log_q[1], np.float64))
+    ref_z = np.logaddexp.reduce(ref_w + np.asarray(returns, np.float64)) - np.log(4)
+    assert float(log_z) == pytest.approx(ref_z, rel=1e-6)
+    assert float(value) == pytest.approx(490.0 - ref_z, rel=1e-6)
+    assert np.isfinite(gcl.effective_sample_size(log_w))
+
+
+def test_effective_sample_size():
+    np.testing.assert_allclose(gcl.effective_sample_size(jnp.zeros(8)), 8.0, rtol=1e-6)
+    np.testing.assert_allclose(gcl.effective_sample_size(jnp.asarray([0.0, -1e4, -1e4])), 1.0, rtol=1e-6)
+    w = np.array([1.0, 2.0, 3.0])
+    np.testing.assert_allclose(gcl.effective_sample_size(jnp.log(jnp.asarray(w))), w.sum() ** 2 / (w ** 2).sum(),
+                               rtol=1e-5)
+
+
+def test_objective_gradient_against_finite_differences():
+    reward = networks.Reward(widths=(6,), output_scale=1.0)
+    key = jax.random.PRNGKey(5)
+    obs = jax.random.normal(key, (5, 7, 3))
+    params = reward.init(key, jnp.zeros((3,)))
+    batch = gcl.Batch(obs=obs, action=jnp.zeros((5, 7, 1)), mask=jnp.arange(7)[None, :] < jnp.asarray([[7], [7], [5], [7], [3]]),
+                      columns=jnp.arange(5), slots=jnp.zeros((3,), jnp.int32))
+    log_w = jnp.asarray([-3.0, -1.0, -2.5, 0.5, -0.7])
+
+    def value(p):
+        returns = gcl.trajectory_returns(lambda q, o, a: reward.apply(q, o), p, batch)
+        return gcl.objective(returns, log_w, 2)[0]
+
+    grads = jax.grad(value)(params)
+    flat, unravel = jax.flatten_util.ravel_pytree(params)
+    flat64 = np.asarray(flat, np.float64)
+    g = np.asarray(jax.flatten_util.ravel_pytree(grads)[0])
+    rng = np.random.default_rng(0)
+    for i in rng.choice(len(flat64), 8, replace=False):
+        eps = 1e-2
+        up, down = flat64.copy(), flat64.copy()
+        up[i] += eps
+        down[i] -= eps
+        fd = (float(value(unravel(jnp.asarray(up, jnp.float32)))) - float(value(unravel(jnp.asarray(down, jnp.float32))))) / (2 * eps)
+        assert g[i] == pytest.approx(fd, rel=0.05, abs=2e-3)
+
+
+# ----------------------------------------------------------------------------- whole episodes in replay
+
+
+def _replay_with_episodes(capacity, num_envs, lengths_per_env, steps):
+    mem = replay.init(capacity, num_envs, 1, 1, 1, episode_length=10)
+    counters = [0] * num_envs
+    index = [0] * num_envs
+    for step in range(steps):
+        done = []
+        for e in range(num_envs):
+            counters[e] += 1
+            length = lengths_per_env[e][index[e] % len(lengths_per_env[e])]
+            end = counters[e] == length
+            done.append(end)
+            if end:
+                counters[e] = 0
+                index[e] += 1
+        obs = jnp.full((num_envs, 1, 1), float(step))
+        zeros = jnp.zeros((num_envs, 1))
+        mem = replay.insert(mem, obs, obs, obs, obs + 1, zeros, zeros, jnp.asarray(done), jnp.zeros(num_envs, bool),
+                            obs, zeros)
+    return mem
+
+
+def test_finished_episodes_newest_first_and_complete_only():
+    mem = _replay_with_episodes(capacity=28, num_envs=2, lengths_per_env=[[3, 4], [5]], steps=13)
+    found = replay.finished_episodes(mem, 8)
+    got = [(int(e), int(s), int(n), int(a)) for e, s, n, a, v in
+           zip(found.env, found.start, found.length, found.age, found.valid) if v]
+    # env 0 ends at steps 2, 6, 9 (lengths 3, 4, 3), env 1 at 4, 9; newest first (ties: higher env first).
+    assert got == [(1, 5, 5, 3), (0, 7, 3, 3), (0, 3, 4, 6), (1, 0, 5, 8), (0, 0, 3, 10)]
+    assert int(jnp.sum(found.valid)) == 5
+    obs, _ = replay.episode_steps(mem, found.start[1], found.env[1], 3)
+    np.testing.assert_allclose(obs[:, 0, 0], [7.0, 8.0, 9.0])
+
+
+def test_finished_episodes_skip_the_partially_overwritten_oldest():
+    mem = _replay_with_episodes(capacity=6, num_envs=1, lengths_per_env=[[4]], steps=10)  # wrapped ring
+    found = replay.finished_episodes(mem, 3)
+    got = [(int(s), int(n)) for s, n, v in zip(found.start, found.length, found.valid) if v]
+    # Steps 4..9 are stored; only the episode of steps 4..7 is complete (rows 4, 5, 0, 1).
+    assert got == [(4, 4)]
+    obs, _ = replay.episode_steps(mem, found.start[0], found.env[0], 4)
+    np.testing.assert_allclose(obs[:, 0, 0], [4.0, 5.0, 6.0, 7.0])

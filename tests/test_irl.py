@@ -1,0 +1,131 @@
+"""IMARL end to end on a tiny swarm: GCL inside the training scan, its invariants, reward transfer."""
+
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs
+from imarl_jax import checkpoint, config as cfg, demos as demos_lib, gcl, reward as reward_lib, train
+
+TINY_IRL = ["env.num_fish=4", "env.num_neighbours=2", "env.episode_length=10", "train.num_envs=2",
+            "train.total_steps=240", "train.log_every=40", "train.checkpoint_every=120", "train.progress=false",
+            "replay.capacity=80", "replay.start_size=40", "replay.refresh_every=5", "vracer.batch_size=4",
+            "networks.policy_width=8", "networks.reward_width=16", "gcl.enabled=true", "gcl.demo_episodes=6",
+            "gcl.demo_min_rotation=0.0", "gcl.reward_every=2", "gcl.learning_rate=0.01", "gcl.background_size=12",
+            "gcl.demo_batch=4", "gcl.background_batch=4"]
+
+
+@pytest.fixture(scope="module")
+def irl_run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("irl")
+    config = cfg.from_dict(cfg.apply_overrides({}, [*TINY_IRL, f"gcl.demos={root / 'demos.npz'}"]))
+    summary = train.run(config, str(root / "run"), num_seeds=2, progress=False, echo=lambda *a: None)
+    return config, str(root / "run"), summary
+
+
+def test_irl_run_logs_reward_metrics_and_exports(irl_run):
+    config, run_dir, summary = irl_run
+    assert os.path.exists(config.gcl.demos)  # generated because it was missing
+    rows = [json.loads(line) for line in open(os.path.join(run_dir, "metrics.jsonl"))]
+    last = [r for r in rows if r["env_steps"] == 240]
+    assert len(last) == 2
+    for r in last:
+        for key in ("demo_return", "background_return", "log_z", "ess", "reward_updates", "episode_return"):
+            assert r[key] is not None and np.isfinite(r[key]), key
+        assert r["reward_updates"] == 101  # every iteration from the first ready one (19) to 119
+        assert 1.0 <= r["ess"] <= 8.0
+    export = checkpoint.load_export(run_dir)
+    assert export["meta"]["seeds"] == [0, 1]
+    assert "reward_params" in export and "controller" in export
+
+
+def test_replay_rewards_are_current_for_every_agent(irl_run):
+    """After reward updates all agents' replay rewards come from the current reward network (the
+    reference refreshed only agent 0's)."""
+    config, run_dir, _ = irl_run
+    _, state, _ = checkpoint.restore(run_dir)
+    trainer = train.make_train(config)
+    for seed in range(2):
+        s = jax.tree_util.tree_map(lambda x: x[seed], state)
+        expected = trainer.reward_fn(s.gcl.params, s.replay.obs, s.replay.action)
+        np.testing.assert_allclose(s.replay.reward, expected, rtol=1e-5, atol=1e-6)
+        assert float(jnp.std(s.replay.reward[..., -1])) > 0  # the last agent's rewards are learned ones too
+
+
+def test_demonstrations_are_rescaled_like_replay(irl_run):
+    """The controller and the cache see demonstrations through the replay's scaler."""
+    config, run_dir, _ = irl_run
+    _, state, _ = checkpoint.restore(run_dir)
+    trainer = train.make_train(config)
+    s = jax.tree_util.tree_map(lambda x: x[0], state)
+    assert bool(s.scaler.fitted)
+    demos = trainer.demo_data()
+    scaled = (demos.obs - s.scaler.mean) / s.scaler.std
+    d, a = scaled.shape[-1], demos.action.shape[-1]
+    expected = gcl.fit_controller(scaled.reshape(-1, d), demos.action.reshape(-1, a), jnp.ones(scaled.size // d, bool))
+    np.testing.assert_allclose(s.gcl.controller.weights, expected.weights, rtol=1e-4, atol=1e-4)
+    row = gcl.demo_columns(gcl.controller_log_prob(expected, "clipped_normal", trainer.policy.low, trainer.policy.high),
+                           demos, s.scaler.apply)
+    np.testing.assert_allclose(s.gcl.log_q[0, :row.shape[0]], row, rtol=1e-4, atol=1e-3)
+
+
+def test_learned_reward_ranks_demonstrations_above_random_trajectories(irl_run):
+    config, run_dir, _ = irl_run
+    demos = demos_lib.load(config.gcl.demos)
+    env = config.env.make()
+
+    def random_episode(key):
+        def body(state, k):
+            k_a, k_s = jax.random.split(k)
+            action = jax.random.uniform(k_a, (env.num_agents, env.act_dim), minval=env.action_low, maxval=env.action_high)
+            obs = env.observe(state)
+            state, *_ = env.step(state, action, k_s)
+            return state, (obs, action)
+        state, _ = env.reset(key)
+        return jax.lax.scan(body, state, jax.random.split(key, env.episode_length))[1]
+
+    obs, actions = jax.vmap(random_episode)(jax.random.split(jax.random.PRNGKey(7), 6))
+    for seed in range(2):
+        model = reward_lib.load(run_dir, seed=seed)
+        demo_return = np.asarray(model.returns(demos.obs, demos.actions)).mean()
+        random_return = np.asarray(model.returns(obs, actions)).mean()
+        assert demo_return > random_return, (seed, demo_return, random_return)
+
+
+def test_reward_cli_reports_returns(irl_run, capsys):
+    config, run_dir, _ = irl_run
+    reward_lib.main(["--run", run_dir, "--demos", config.gcl.demos])
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["episodes"] == 6 and len(out["return_per_agent"]) == 2
+
+
+def test_frozen_reward_transfer_trains_on_the_learned_reward(irl_run, tmp_path):
+    config, run_dir, _ = irl_run
+    base = [o for o in TINY_IRL if not o.startswith("gcl.")] + ["train.total_steps=80", "train.checkpoint_every=80"]
+    transfer = cfg.from_dict(cfg.apply_overrides({}, [*base, f"reward.from={run_dir}", "reward.seed=1"]))
+    train.run(transfer, str(tmp_path / "transfer"), num_seeds=1, progress=False)
+    _, state, _ = checkpoint.restore(str(tmp_path / "transfer"))
+    s = jax.tree_util.tree_map(lambda x: x[0], state)
+    model = reward_lib.load(run_dir, seed=1)
+    raw = s.replay.obs * s.scaler.std + s.scaler.mean
+    np.testing.assert_allclose(s.replay.reward, model(raw, s.replay.action), rtol=1e-4, atol=1e-5)
+    # The config names the source and the transfer reads what it trained on from the export.
+    assert transfer.reward.from_run == run_dir
+
+
+def test_gcl_config_errors(tmp_path):
+    with pytest.raises(cfg.ConfigError, match="gcl.pooling"):
+        cfg.from_dict(cfg.apply_overrides({}, ["gcl.pooling=some"]))
+    with pytest.raises(cfg.ConfigError, match="reward.from"):
+        cfg.from_dict(cfg.apply_overrides({}, ["gcl.enabled=true", f"reward.from={tmp_path}"]))
+    with pytest.raises(cfg.ConfigError, match="not a run directory"):
+        train.make_train(cfg.from_dict(cfg.apply_overrides({}, [*TINY_IRL[:4], f"reward.from={tmp_path}"])))
+    bad = tmp_path / "demos.npz"
+    np.savez(bad, obs=np.zeros((1, 3, 4, 5), np.float32))
+    with pytest.raises(demos_lib.DemoFileError, match="demos.npz"):
+        train.make_train(cfg.from_dict(cfg.apply_overrides({}, [*TINY_IRL, f"gcl.demos={bad}"])))
+    assert envs.make("swarm").obs_dim == 35
