@@ -1,10 +1,15 @@
 """Training throughput on the swarm configuration, one JSON line per case.
 
-    python benchmarks/train_throughput.py [--config configs/swarm_rl.yaml] [--seeds 1 8] [--iterations 2000]
+    python benchmarks/train_throughput.py [--cases forward_rl irl] [--seeds 1 8] [--iterations 2000]
 
-Replay is filled past `start_size` (set small here, so updates start at once) before timing; each
-case reports policy updates and environment steps per second of `advance`, compile time and the
-bytes of training state per seed (the replay memory dominates).
+Cases: `forward_rl` (configs/swarm_rl.yaml) and `irl` (configs/swarm_irl.yaml, whose demonstration
+file is generated first if missing). Replay is filled past `start_size` (set small here, so
+updates start at once) before timing; each case reports policy updates and environment steps per
+second of `advance`, compile time and the bytes of training state per seed (the replay memory
+dominates). The IRL case adds the time of one reward update (background insert with its cache
+row and columns, the Adam step, the replay reward refresh and V-tbc recomputation) and the share
+of the wall time that reward updates take at the configured `gcl.reward_every`; compare its
+`wall_s` with the forward case's at the same iterations for the IRL/RL ratio.
 """
 
 import argparse
@@ -25,25 +30,49 @@ def state_bytes(state) -> int:
     return sum(x.size * x.dtype.itemsize for x in jax.tree_util.tree_leaves(state))
 
 
-def measure(config, seeds: int, iterations: int) -> dict:
+CONFIGS = {"forward_rl": "configs/swarm_rl.yaml", "irl": "configs/swarm_irl.yaml"}
+
+
+def time_reward_update(trainer, state, hp, demos, repeats: int = 5) -> float:
+    """Seconds per reward update of seed-batched states, measured on its own."""
+    step = jax.numpy.int32(trainer.first_ready_iteration() + 1)
+    update = jax.jit(jax.vmap(lambda s, k: trainer._reward_update(s, hp, k, step, demos)))
+    keys = jax.random.split(jax.random.PRNGKey(0), state.env_steps.shape[0])
+    jax.block_until_ready(update(state, keys))
+    start = time.perf_counter()
+    for _ in range(repeats):
+        out = update(state, keys)
+    jax.block_until_ready(out)
+    return (time.perf_counter() - start) / repeats
+
+
+def measure(config, seeds: int, iterations: int, case: str) -> dict:
     trainer = train.make_train(config)
     hp = trainer.hparams()
+    demos = trainer.demo_data()
     state = train.init_states(trainer, list(range(seeds)))
     per_seed = state_bytes(state) // seeds
     warm = trainer.first_ready_iteration() + 1  # fill replay to start_size and fit the scaler
-    state, _ = train.make_advance(trainer, warm)(state, hp, jax.numpy.int32(0))
+    state, _ = train.make_advance(trainer, warm)(state, hp, jax.numpy.int32(0), demos)
     advance = train.make_advance(trainer, iterations)
     start = time.perf_counter()
-    state, m = advance(state, hp, jax.numpy.int32(warm))
+    state, m = advance(state, hp, jax.numpy.int32(warm), demos)
     jax.block_until_ready(state)
     compile_s = time.perf_counter() - start
     start = time.perf_counter()
-    state, m = advance(state, hp, jax.numpy.int32(warm + iterations))
+    state, m = advance(state, hp, jax.numpy.int32(warm + iterations), demos)
     jax.block_until_ready(state)
     wall = time.perf_counter() - start
     updates = iterations * trainer.updates_per_iteration
     env_steps = iterations * config.train.num_envs
-    return {"benchmark": "train_throughput", "case": "forward_rl", "seeds": seeds,
+    extra = {}
+    if trainer.learns_reward:
+        reward_s = time_reward_update(trainer, state, hp, demos)
+        per_step = reward_s / config.gcl.reward_every  # amortised over the reward interval
+        extra = {"reward_every": config.gcl.reward_every, "reward_update_s": reward_s,
+                 "reward_update_share": per_step * env_steps / wall,
+                 "reward_updates_in_timed_call": int(iterations * config.train.num_envs // config.gcl.reward_every)}
+    return {"benchmark": "train_throughput", "case": case, "seeds": seeds, **extra,
             "num_envs": config.train.num_envs, "num_agents": trainer.env.num_agents,
             "batch_time_steps": config.vracer.batch_size, "iterations": iterations,
             "policy_updates_per_s_per_seed": updates / wall, "env_steps_per_s_per_seed": env_steps / wall,
@@ -54,14 +83,16 @@ def measure(config, seeds: int, iterations: int) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser()
-    parser.add_argument("--config", default="configs/swarm_rl.yaml")
+    parser.add_argument("--cases", nargs="+", default=["forward_rl"], choices=sorted(CONFIGS))
     parser.add_argument("--set", action="append", default=[])
     parser.add_argument("--seeds", type=int, nargs="+", default=[1, 8])
     parser.add_argument("--iterations", type=int, default=2000)
     args = parser.parse_args()
-    config = cfg.load_config(args.config, ["replay.start_size=2048", *args.set])
-    for s in args.seeds:
-        print(json.dumps(measure(config, s, args.iterations)), flush=True)
+    for case in args.cases:
+        config = cfg.load_config(CONFIGS[case], ["replay.start_size=2048", *args.set])
+        train.ensure_demos(config)
+        for s in args.seeds:
+            print(json.dumps(measure(config, s, args.iterations, case)), flush=True)
 
 
 if __name__ == "__main__":

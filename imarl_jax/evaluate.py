@@ -1,9 +1,10 @@
 """Roll out a trained policy's mean action and summarise the environment return.
 
-    python -m imarl_jax.evaluate --run runs/NAME [--seed i] [--episodes K]
+    python -m imarl_jax.evaluate --run runs/NAME [--seed i | --all-seeds] [--episodes K]
 
-Prints one JSON object: mean and spread of the environment return over K episodes and, on the
-swarm, the time-averaged rotation and polarization of each episode.
+Prints one JSON object (one per seed with --all-seeds): mean and spread of the environment return
+over K episodes and, on the swarm, the time-averaged rotation and polarization of each episode.
+Reads the run's light export (`export.npz`), so a run trained on a GPU is evaluated anywhere.
 """
 
 from __future__ import annotations
@@ -62,19 +63,31 @@ def summarise(traj: dict) -> dict:
     return out
 
 
-def evaluate_run(run_dir: str, seed_index: int = 0, episodes: int = 10, key: int = 12345) -> dict:
-    from imarl_jax import checkpoint, train
+def load_policy(run_dir: str, seed_index: int = 0, step: int | None = None):
+    """(trainer, policy params, scaler, seeds, export) of one seed, from the light export."""
+    import os
 
-    config, state, seeds = checkpoint.restore(run_dir)
+    from envs.schema import ConfigError
+    from imarl_jax import checkpoint, train
+    from imarl_jax.config import load_config
+
+    config = load_config(os.path.join(run_dir, "config.yaml"))
+    export = checkpoint.load_export(run_dir, step)
+    seeds = export["meta"]["seeds"]
     if not 0 <= seed_index < len(seeds):
-        from envs.schema import ConfigError
         raise ConfigError(f"--seed: {seed_index} is out of range; the run has seeds 0..{len(seeds) - 1}")
-    trainer = train.make_train(config)
-    pick = lambda x: x[seed_index]  # noqa: E731
-    params = jax.tree_util.tree_map(pick, state.policy_params)
-    scaler = jax.tree_util.tree_map(pick, state.scaler)
+    trainer = train.make_train(config, load_data=False)
+    pick = lambda x: jnp.asarray(np.asarray(x)[seed_index])  # noqa: E731
+    params = jax.tree_util.tree_map(pick, export["policy_params"])
+    s = export["scaler"]
+    scaler = train.Scaler(mean=pick(s["mean"]), std=pick(s["std"]), fitted=pick(s["fitted"]))
+    return trainer, params, scaler, seeds, export
+
+
+def evaluate_run(run_dir: str, seed_index: int = 0, episodes: int = 10, key: int = 12345) -> dict:
+    trainer, params, scaler, seeds, export = load_policy(run_dir, seed_index)
     traj = rollout_mean_policy(trainer, params, scaler, jax.random.PRNGKey(key), episodes)
-    out = {"run": run_dir, "seed": seeds[seed_index], "env_steps": int(np.asarray(state.env_steps)[seed_index])}
+    out = {"run": run_dir, "seed": seeds[seed_index], "env_steps": int(np.asarray(export["env_steps"])[seed_index])}
     out.update(summarise(jax.device_get(traj)))
     return out
 
@@ -83,9 +96,15 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m imarl_jax.evaluate", description=__doc__.split("\n")[0])
     parser.add_argument("--run", required=True)
     parser.add_argument("--seed", type=int, default=0, help="index of the seed within the run")
+    parser.add_argument("--all-seeds", action="store_true", help="one JSON line per seed of the run")
     parser.add_argument("--episodes", type=int, default=10)
     args = parser.parse_args(argv)
-    print(json.dumps(evaluate_run(args.run, args.seed, args.episodes)))
+    if args.all_seeds:
+        from imarl_jax import checkpoint
+        for i in range(len(checkpoint.load_export(args.run)["meta"]["seeds"])):
+            print(json.dumps(evaluate_run(args.run, i, args.episodes)), flush=True)
+    else:
+        print(json.dumps(evaluate_run(args.run, args.seed, args.episodes)))
 
 
 main = cli_main(main)

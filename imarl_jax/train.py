@@ -388,7 +388,9 @@ class Trainer:
         return out
 
 
-def make_train(config: Config) -> Trainer:
+def make_train(config: Config, load_data: bool = True) -> Trainer:
+    """The trainer of a config. `load_data=False` skips the demonstrations and the frozen reward:
+    enough to roll out or evaluate networks, not to initialise or advance a training state."""
     env = config.env.make()
     v = config.vracer
     half_range = 0.5 * (env.action_high - env.action_low)
@@ -400,9 +402,9 @@ def make_train(config: Config) -> Trainer:
     policy = vracer.Policy(apply=network.apply, kind=v.distribution, low=env.action_low, high=env.action_high)
     updates = max(1, int(round(config.train.updates_per_step * config.train.num_envs)))
     info_keys = ("rotation", "polarization") if config.env.name == "swarm" else ()
-    demos = load_demo_data(config, env) if config.gcl.enabled else None
+    demos = load_demo_data(config, env) if config.gcl.enabled and load_data else None
     frozen = None
-    if config.reward.from_run is not None:
+    if config.reward.from_run is not None and load_data:
         from imarl_jax import checkpoint
         frozen = checkpoint.load_frozen_reward(config.reward.from_run, config.reward.seed, config.reward.step,
                                                env=env)
