@@ -105,6 +105,9 @@ class GclConfig:
     pooling: str = spec("full", choices=("full", "minibatch"),
                         doc="importance-weight pool: every distribution, or the sampled ones (reference)")
     learning_rate: float = spec(1e-4, low=0.0, low_open=True, doc="reward Adam step (reference: 1e-4 / N)")
+    weight_temperature: float = spec(1.0, low=0.0, low_open=True,
+                                     doc="divides log q in the importance weights; 1 is exact (SPEC 5); "
+                                         "T (episode length) pools per-step geometric-mean densities")
     adam_b1: float = spec(0.9, low=0.0, high=1.0)
     adam_b2: float = spec(0.999, low=0.0, high=1.0)
     adam_eps: float = spec(1e-8, low=0.0, low_open=True)

@@ -33,10 +33,12 @@ from imarl_jax import distributions
 class HParams:
     """Traced reward-learning hyper-parameters (a sweep over them is a vmap)."""
     learning_rate: jax.Array
+    weight_temperature: jax.Array  # log q is divided by this in the weights (1: exact pooling)
 
     @classmethod
     def from_config(cls, gcl_config) -> "HParams":
-        return cls(learning_rate=jnp.asarray(gcl_config.learning_rate, jnp.float32))
+        f = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+        return cls(learning_rate=f(gcl_config.learning_rate), weight_temperature=f(gcl_config.weight_temperature))
 
 
 @struct.dataclass
@@ -239,13 +241,14 @@ def pool_log_alpha(filled: jax.Array, slots: int, demo_batch: int, background_ba
 
 
 def log_weights(log_q: jax.Array, batch: Batch, filled: jax.Array, demo_batch: int, background_batch: int,
-                pooling: str) -> jax.Array:
-    """log w_j = -logsumexp_k(log alpha_k + log q_k(tau_j)) for the M sampled trajectories.
+                pooling: str, temperature=1.0) -> jax.Array:
+    """log w_j = -logsumexp_k(log alpha_k + log q_k(tau_j) / temperature) for the M sampled
+    trajectories; temperature 1 is the exact estimator of SPEC 5.
 
     pooling "full": every distribution in the pool (SPEC 5). "minibatch": as the reference code,
     only the controller (alpha M1/(M1+M2)) and the policies of the sampled background trajectories
     (1/(M1+M2) each, duplicates counted)."""
-    sampled = log_q[:, batch.columns]                                   # [1 + S, M]
+    sampled = log_q[:, batch.columns] / temperature                     # [1 + S, M]
     if pooling == "full":
         log_alpha = pool_log_alpha(filled, log_q.shape[0] - 1, demo_batch, background_batch)
         return -jax.nn.logsumexp(log_alpha[:, None] + sampled, axis=0)
@@ -299,7 +302,8 @@ def update(state: GCLState, key: jax.Array, hp: HParams, reward_fn: Callable, op
            demos: DemoData, rescale: Callable, demo_batch: int, background_batch: int, pooling: str):
     """One Adam ascent step on L; returns (state, stats)."""
     batch = sample_batch(key, demos, state.background, demo_batch, background_batch, rescale)
-    log_w = log_weights(state.log_q, batch, state.background.filled, demo_batch, background_batch, pooling)
+    log_w = log_weights(state.log_q, batch, state.background.filled, demo_batch, background_batch, pooling,
+                        hp.weight_temperature)
 
     def loss_fn(params):
         returns = trajectory_returns(reward_fn, params, batch)

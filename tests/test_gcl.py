@@ -257,3 +257,18 @@ def test_finished_episodes_skip_the_partially_overwritten_oldest():
     assert got == [(4, 4)]
     obs, _ = replay.episode_steps(mem, found.start[0], found.env[0], 4)
     np.testing.assert_allclose(obs[:, 0, 0], [4.0, 5.0, 6.0, 7.0])
+
+
+def test_weight_temperature_pools_tempered_densities():
+    """Temperature tau pools q_k^(1/tau) (tau = T: per-step geometric means); tau = 1 is exact."""
+    log_q = jnp.asarray([[-300.0, -500.0, -350.0], [-420.0, -380.0, -600.0]])
+    batch = gcl.Batch(obs=jnp.zeros((3, 1, 1)), action=jnp.zeros((3, 1, 1)), mask=jnp.ones((3, 1), bool),
+                      columns=jnp.arange(3), slots=jnp.zeros((1,), jnp.int32))
+    for tau in (1.0, 100.0):
+        log_w = gcl.log_weights(log_q, batch, jnp.int32(1), 2, 1, "full", tau)
+        q = np.asarray(log_q, np.float64) / tau
+        ref = -np.logaddexp(np.log(2 / 3) + q[0], np.log(1 / 3) + q[1])
+        np.testing.assert_allclose(log_w, ref, rtol=1e-6)
+    tempered = gcl.log_weights(log_q, batch, jnp.int32(1), 2, 1, "full", 100.0)
+    exact = gcl.log_weights(log_q, batch, jnp.int32(1), 2, 1, "full", 1.0)
+    assert gcl.effective_sample_size(tempered) > gcl.effective_sample_size(exact)
