@@ -28,3 +28,9 @@ gcl:
   background_size: 100       # 10 episodes of 10 agent-trajectories
   demo_batch: 16
   background_batch: 16
+  # Exact pooling (1.0) leaves an effective sample size of ~1 here: trajectory log-densities
+  # differ by hundreds of nats, so one demonstration dominates Z and the demonstration returns
+  # fall below the background's. Pooling per-step geometric means (temperature = T) keeps
+  # ~22 of 32 effective samples and the demonstrations' learned return rises above the
+  # background's (docs/RESULTS.md).
+  weight_temperature: 200

@@ -16,7 +16,7 @@ TINY_IRL = ["env.num_fish=4", "env.num_neighbours=2", "env.episode_length=10", "
             "replay.capacity=80", "replay.start_size=40", "replay.refresh_every=5", "vracer.batch_size=4",
             "networks.policy_width=8", "networks.reward_width=16", "gcl.enabled=true", "gcl.demo_episodes=6",
             "gcl.demo_min_rotation=0.0", "gcl.reward_every=2", "gcl.learning_rate=0.01", "gcl.background_size=12",
-            "gcl.demo_batch=4", "gcl.background_batch=4"]
+            "gcl.demo_batch=4", "gcl.background_batch=4", "gcl.weight_temperature=10"]
 
 
 @pytest.fixture(scope="module")
