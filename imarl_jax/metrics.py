@@ -15,9 +15,13 @@ def _clean(x):
 
 
 class MetricsLogger:
-    """Appends one JSON object per seed per log interval to `run_dir/metrics.jsonl`."""
+    """Appends one JSON object per seed per log interval to `run_dir/metrics.jsonl`.
 
-    def __init__(self, run_dir: str, seeds, tensorboard: bool = False):
+    `episode_log` [K, C] rows (end step, return, info...) become `episodes`: a dict of lists with
+    one entry per episode finished in the interval (for running medians over episodes)."""
+
+    def __init__(self, run_dir: str, seeds, tensorboard: bool = False, info_keys=()):
+        self.columns = ("end_step", "return", *info_keys)
         self.path = os.path.join(run_dir, "metrics.jsonl")
         self.seeds = list(seeds)
         self.file = open(self.path, "a")
@@ -36,13 +40,19 @@ class MetricsLogger:
             row = {"seed": seed}
             for key, value in chunk_metrics.items():
                 v = np.asarray(value)[i]
+                if key == "episode_log":
+                    kept = v[np.isfinite(v[:, 0])]
+                    row["episodes_detail"] = {c: [round(float(x), 6) for x in kept[:, j]]
+                                              for j, c in enumerate(self.columns)}
+                    row["episodes_detail"]["end_step"] = [int(x) for x in kept[:, 0]]
+                    continue
                 row[key] = int(v) if np.issubdtype(v.dtype, np.integer) else _clean(v)
             row["wall_time"] = round(wall_time, 3)
             rows.append(row)
             self.file.write(json.dumps(row) + "\n")
             if self.writers:
                 for key, value in row.items():
-                    if key not in ("seed", "env_steps") and value is not None:
+                    if key not in ("seed", "env_steps", "episodes_detail") and value is not None:
                         self.writers[i].add_scalar(key, value, row["env_steps"])
         self.file.flush()
         return rows

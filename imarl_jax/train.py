@@ -68,6 +68,11 @@ class MetricSums:
     updates: jax.Array
     reward: dict         # GCL statistic -> sum over the reward updates since the last log
     reward_updates: jax.Array
+    episode_log: jax.Array    # [EPISODE_LOG, 2 + info]: end step, return, info time averages
+    episode_log_count: jax.Array
+
+
+EPISODE_LOG = 256  # finished episodes recorded one by one per log interval (the means use all)
 
 
 REWARD_STATS = ("demo_return", "background_return", "log_z", "ess", "ess_z", "objective")
@@ -162,7 +167,9 @@ class Trainer:
     def _zero_metrics(self) -> MetricSums:
         z = jnp.float32(0)
         return MetricSums(episodes=z, returns=z, length=z, info={k: z for k in self.info_keys}, loss=z, updates=z,
-                          reward={k: z for k in REWARD_STATS}, reward_updates=z)
+                          reward={k: z for k in REWARD_STATS}, reward_updates=z,
+                          episode_log=jnp.full((EPISODE_LOG, 2 + len(self.info_keys)), jnp.nan, jnp.float32),
+                          episode_log_count=jnp.int32(0))
 
     # -- rewards: the environment's, a learned one (GCL) or a frozen learned one
     def _reward_input_dim(self) -> int:
@@ -221,7 +228,7 @@ class Trainer:
         stored_reward = self._replay_reward(state, scaled, action, reward)
         mem = replay.insert(state.replay, scaled, action, mean, std, stored_reward, value, terminated, truncated,
                             next_scaled, final_value)
-        tracker, metrics = self._track(state.episodes, state.metrics, reward, info, done)
+        tracker, metrics = self._track(state.episodes, state.metrics, reward, info, done, state.env_steps + e)
 
         # Automatic reset: the stored transition above already holds the real final state.
         reset_state, reset_obs = jax.vmap(env.reset)(jax.random.split(k_reset, e))
@@ -242,11 +249,17 @@ class Trainer:
         return jax.lax.cond(step >= first, lambda s, h, k: self._learn(s, h, k, refresh_due),
                             lambda s, h, k: s, state, hp, k_update)
 
-    def _track(self, tracker: EpisodeTracker, metrics: MetricSums, reward, info, done):
+    def _track(self, tracker: EpisodeTracker, metrics: MetricSums, reward, info, done, env_steps):
         returns = tracker.returns + jnp.mean(reward, axis=-1)
         length = tracker.length + 1
         sums = {k: tracker.info[k] + info[k] for k in self.info_keys}
         finished = done.astype(jnp.float32)
+        # One row per finished episode (end step, return, time averages), beyond the cap dropped.
+        slot = metrics.episode_log_count + jnp.cumsum(done) - 1
+        rows = jnp.stack([jnp.broadcast_to(env_steps, returns.shape).astype(jnp.float32), returns,
+                          *[sums[k] / length for k in self.info_keys]], axis=-1)
+        log = metrics.episode_log.at[jnp.where(done, slot, EPISODE_LOG)].set(rows, mode="drop")
+        metrics = metrics.replace(episode_log=log, episode_log_count=metrics.episode_log_count + jnp.sum(done))
         metrics = metrics.replace(
             episodes=metrics.episodes + jnp.sum(finished),
             returns=metrics.returns + jnp.sum(finished * returns),
@@ -380,6 +393,7 @@ class Trainer:
                "loss": jnp.where(m.updates > 0, m.loss / jnp.maximum(m.updates, 1), jnp.nan),
                "replay_size": state.replay.size * self.config.train.num_envs}
         out.update({k: per_episode(v) for k, v in m.info.items()})
+        out["episode_log"] = m.episode_log
         if state.gcl is not None:
             per_update = lambda x: jnp.where(m.reward_updates > 0, x / jnp.maximum(m.reward_updates, 1), jnp.nan)  # noqa: E731
             out.update({k: per_update(m.reward[k]) for k in REWARD_STATS})
@@ -512,7 +526,7 @@ def run(config: Config, out_dir: str, num_seeds: int = 1, resume: bool = False, 
     total_iterations = math.ceil(tc.total_steps / e)
     chunk = max(1, tc.log_every // e)
     done_iterations = int(np.asarray(state.env_steps)[0]) // e
-    logger = metrics_lib.MetricsLogger(out_dir, seeds, tensorboard=tc.tensorboard)
+    logger = metrics_lib.MetricsLogger(out_dir, seeds, tensorboard=tc.tensorboard, info_keys=trainer.info_keys)
     show = tc.progress if progress is None else progress
     bar = metrics_lib.progress_bar(tc.total_steps, done_iterations * e, show)
     advances: dict[int, Any] = {}
@@ -529,7 +543,7 @@ def run(config: Config, out_dir: str, num_seeds: int = 1, resume: bool = False, 
         done_iterations += n
         env_steps = done_iterations * e
         rows = logger.log(chunk_metrics, wall_time=time.time() - start_wall)
-        summary_rows = rows
+        summary_rows = [{k: v for k, v in r.items() if k != "episodes_detail"} for r in rows]
         bar.update(n * e)
         bar.set_postfix(metrics_lib.postfix(rows))
         bad = _non_finite(state, rows)

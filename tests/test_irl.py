@@ -129,3 +129,19 @@ def test_gcl_config_errors(tmp_path):
     with pytest.raises(demos_lib.DemoFileError, match="demos.npz"):
         train.make_train(cfg.from_dict(cfg.apply_overrides({}, [*TINY_IRL, f"gcl.demos={bad}"])))
     assert envs.make("swarm").obs_dim == 35
+
+
+def test_analyze_cli_writes_the_report(irl_run, tmp_path, capsys):
+    from imarl_jax import analyze
+    _, run_dir, _ = irl_run
+    analyze.main(["--run", run_dir, "--seed", "1", "--out", str(tmp_path / "report"), "--no-animation"])
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    for name in ("training_return", "training_rotation", "demo_vs_background", "order_parameters", "trajectories",
+                 "final_configuration", "reward_sensitivity", "reward_per_fish"):
+        assert name in out["figures"]
+        assert os.path.getsize(tmp_path / "report" / f"{name}.png") > 1000
+    page = open(tmp_path / "report" / "report.html").read()
+    assert page.count("<img") == len(out["figures"]) and "gcl" in page
+    rows = [json.loads(line) for line in open(os.path.join(run_dir, "metrics.jsonl"))]
+    detail = rows[-1]["episodes_detail"]
+    assert len(detail["return"]) == len(detail["end_step"]) == len(detail["rotation"]) == 4  # 20 iterations x 2 envs / T 10

@@ -1,0 +1,49 @@
+"""Figure functions on tiny synthetic arrays; the running band against NumPy."""
+
+import os
+
+import matplotlib
+import numpy as np
+
+from imarl_jax import analyze, plots
+
+
+def test_running_band_against_numpy():
+    values = np.arange(10, dtype=float)
+    median, lo, hi = plots.running_band(values, window=4)
+    assert median[0] == 0 and median[9] == np.median(values[6:10])
+    assert lo[9] == np.percentile(values[6:10], 10) and hi[9] == np.percentile(values[6:10], 90)
+
+
+def test_every_figure_draws_labelled_axes(tmp_path):
+    rng = np.random.default_rng(0)
+    t, n = 30, 5
+    pos = np.cumsum(rng.normal(size=(t, n, 3)), axis=0)
+    head = rng.normal(size=(t, n, 3))
+    head /= np.linalg.norm(head, axis=-1, keepdims=True)
+    r, p = rng.uniform(size=t), rng.uniform(size=t)
+    steps = np.arange(40) * 10.0
+    figures = [
+        plots.training_curves({"seed 0": (steps, rng.normal(size=40))}, "return", "t", reference=1.0, reference_label="x"),
+        plots.demo_vs_background({"seed 0": (steps, steps * 0.1, steps * 0.05)}),
+        plots.order_parameters([("a", r, p), ("b", p, r)]),
+        plots.trajectory_projections([("a", pos)]),
+        plots.final_configuration([("a", pos[-1], head[-1]), ("b", pos[0], head[0])]),
+        plots.reward_sensitivity(np.linspace(-3, 3, 7), {"t = 1": (np.zeros(7), np.ones(7))}),
+        plots.per_fish_reward(rng.normal(size=n), 500),
+        plots.validation(steps, rng.normal(size=40), rng.normal(size=40), 3.0, "hopper"),
+    ]
+    for i, fig in enumerate(figures):
+        for ax in fig.axes:
+            assert ax.get_xlabel() and ax.get_ylabel(), (i, ax.get_title())
+        fig.savefig(tmp_path / f"{i}.png")
+        matplotlib.pyplot.close(fig)
+    gif = plots.animate(pos, head, str(tmp_path / "a.gif"), every=10)
+    assert os.path.getsize(gif) > 0
+
+
+def test_rotate_about_z_keeps_z_and_norm():
+    v = np.array([[1.0, 0.0, 0.5], [0.3, -0.4, 0.1]])
+    out = np.asarray(analyze.rotate_about_z(v, np.pi / 2))
+    np.testing.assert_allclose(out[0], [0.0, 1.0, 0.5], atol=1e-6)
+    np.testing.assert_allclose(np.linalg.norm(out, axis=-1), np.linalg.norm(v, axis=-1), rtol=1e-6)
