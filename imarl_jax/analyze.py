@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 import yaml
 
-from imarl_jax import checkpoint, evaluate, metrics as metrics_lib, plots
+from imarl_jax import evaluate, metrics as metrics_lib, plots
 from imarl_jax.config import cli_main, load_config, to_plain
 
 SENSITIVITY_TIMES = (1, 10, 500)

@@ -18,7 +18,6 @@ log space (R reaches +-500 and log q reaches -1e4: an exp before the logsumexp w
 
 from __future__ import annotations
 
-import math
 from typing import Any, Callable
 
 import jax
@@ -31,14 +30,22 @@ from imarl_jax import distributions
 
 @struct.dataclass
 class HParams:
-    """Traced reward-learning hyper-parameters (a sweep over them is a vmap)."""
+    """Traced reward-learning hyper-parameters (a sweep over them is a vmap). The minibatch sizes
+    are at most the config's `demo_batch` / `background_batch` (the static shapes): a smaller
+    traced size masks the rest; `reward_every` is a multiple of the config's interval."""
     learning_rate: jax.Array
     weight_temperature: jax.Array  # log q is divided by this in the weights (1: exact pooling)
+    reward_every: jax.Array        # int32 environment steps
+    demo_batch: jax.Array          # int32 M1
+    background_batch: jax.Array    # int32 M2
 
     @classmethod
     def from_config(cls, gcl_config) -> "HParams":
         f = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
-        return cls(learning_rate=f(gcl_config.learning_rate), weight_temperature=f(gcl_config.weight_temperature))
+        i = lambda x: jnp.asarray(x, jnp.int32)  # noqa: E731
+        return cls(learning_rate=f(gcl_config.learning_rate), weight_temperature=f(gcl_config.weight_temperature),
+                   reward_every=i(gcl_config.reward_every), demo_batch=i(gcl_config.demo_batch),
+                   background_batch=i(gcl_config.background_batch))
 
 
 @struct.dataclass
@@ -120,6 +127,7 @@ class Batch:
     mask: jax.Array     # [M, T] bool: step within the trajectory's length
     columns: jax.Array  # [M] int32: the trajectories' columns of the cache
     slots: jax.Array    # [M2] int32: the background trajectories' slots
+    valid: jax.Array | None = None  # [M] bool: in the minibatch (traced sizes below the static ones)
 
 
 # ----------------------------------------------------------------------------- controller
@@ -230,17 +238,16 @@ def full_log_q(log_prob_fn: Callable, controller_fn: Callable, background: Backg
 # ----------------------------------------------------------------------------- importance weights
 
 
-def pool_log_alpha(filled: jax.Array, slots: int, demo_batch: int, background_batch: int) -> jax.Array:
+def pool_log_alpha(filled: jax.Array, slots: int, demo_batch, background_batch) -> jax.Array:
     """log alpha_k over the whole pool [1 + S]: the controller draws M1/(M1+M2) of a minibatch, each
     of the `filled` snapshots (N trajectories each, sampled uniformly) (M2/(M1+M2)) / filled."""
-    m = demo_batch + background_batch
+    m1, m2 = jnp.asarray(demo_batch, jnp.float32), jnp.asarray(background_batch, jnp.float32)
     occupied = jnp.arange(slots) < filled
-    snapshot = math.log(background_batch / m) - jnp.log(jnp.maximum(filled, 1).astype(jnp.float32))
-    return jnp.concatenate([jnp.array([math.log(demo_batch / m)], jnp.float32),
-                            jnp.where(occupied, snapshot, -jnp.inf)])
+    snapshot = jnp.log(m2 / (m1 + m2)) - jnp.log(jnp.maximum(filled, 1).astype(jnp.float32))
+    return jnp.concatenate([jnp.log(m1 / (m1 + m2))[None], jnp.where(occupied, snapshot, -jnp.inf)])
 
 
-def log_weights(log_q: jax.Array, batch: Batch, filled: jax.Array, demo_batch: int, background_batch: int,
+def log_weights(log_q: jax.Array, batch: Batch, filled: jax.Array, demo_batch, background_batch,
                 pooling: str, temperature=1.0) -> jax.Array:
     """log w_j = -logsumexp_k(log alpha_k + log q_k(tau_j) / temperature) for the M sampled
     trajectories; temperature 1 is the exact estimator of SPEC 5.
@@ -253,10 +260,11 @@ def log_weights(log_q: jax.Array, batch: Batch, filled: jax.Array, demo_batch: i
         log_alpha = pool_log_alpha(filled, log_q.shape[0] - 1, demo_batch, background_batch)
         return -jax.nn.logsumexp(log_alpha[:, None] + sampled, axis=0)
     if pooling == "minibatch":
-        m = demo_batch + background_batch
+        m1, m2 = jnp.asarray(demo_batch, jnp.float32), jnp.asarray(background_batch, jnp.float32)
         rows = jnp.concatenate([jnp.zeros((1,), jnp.int32), 1 + batch.slots])
-        log_alpha = jnp.concatenate([jnp.array([math.log(demo_batch / m)]),
-                                     jnp.full((background_batch,), -math.log(m))])
+        in_batch = jnp.arange(batch.slots.shape[0]) < background_batch   # masked draws pool nothing
+        log_alpha = jnp.concatenate([jnp.log(m1 / (m1 + m2))[None],
+                                     jnp.where(in_batch, -jnp.log(m1 + m2), -jnp.inf)])
         return -jax.nn.logsumexp(log_alpha[:, None] + sampled[rows], axis=0)
     raise ValueError(f"unknown pooling {pooling!r}")
 
@@ -270,20 +278,33 @@ def effective_sample_size(log_w: jax.Array) -> jax.Array:
 
 
 def sample_batch(key: jax.Array, demos: DemoData, background: BackgroundSet, demo_batch: int,
-                 background_batch: int, rescale: Callable) -> Batch:
+                 background_batch: int, rescale: Callable, demo_count=None, background_count=None) -> Batch:
+    """Draw the static maxima `demo_batch` + `background_batch`; `*_count` (traced, default the
+    maxima) say how many of each are in the minibatch."""
     k_demo, k_slot, k_agent = jax.random.split(key, 3)
     n = demos.obs.shape[2]
-    demo_cols = jax.random.randint(k_demo, (demo_batch,), 0, demos.num_trajectories)
+    demo_cols = _draws(k_demo, demo_batch, demos.num_trajectories)
     episode, agent = demo_cols // n, demo_cols % n
-    slots = jax.random.randint(k_slot, (background_batch,), 0, jnp.maximum(background.filled, 1))
-    bg_agent = jax.random.randint(k_agent, (background_batch,), 0, n)
+    slots = _draws(k_slot, background_batch, jnp.maximum(background.filled, 1))
+    bg_agent = _draws(k_agent, background_batch, n)
     t = background.obs.shape[1]
     steps = jnp.arange(t)
     obs = jnp.concatenate([rescale(demos.obs[episode, :, agent]), background.obs[slots, :, bg_agent]])
     action = jnp.concatenate([demos.action[episode, :, agent], background.action[slots, :, bg_agent]])
     length = jnp.concatenate([demos.length[episode], background.length[slots]])
     columns = jnp.concatenate([demo_cols, demos.num_trajectories + slots * n + bg_agent])
-    return Batch(obs=obs, action=action, mask=steps[None, :] < length[:, None], columns=columns, slots=slots)
+    demo_count = demo_batch if demo_count is None else demo_count
+    background_count = background_batch if background_count is None else background_count
+    valid = jnp.concatenate([jnp.arange(demo_batch) < demo_count, jnp.arange(background_batch) < background_count])
+    return Batch(obs=obs, action=action, mask=steps[None, :] < length[:, None], columns=columns, slots=slots,
+                 valid=valid)
+
+
+def _draws(key: jax.Array, count: int, high) -> jax.Array:
+    """`count` uniform integers in [0, high), draw i from its own folded key: the first m draws
+    do not depend on `count`, so a traced minibatch size below the static one samples exactly
+    what a program compiled for that size samples."""
+    return jax.vmap(lambda i: jax.random.randint(jax.random.fold_in(key, i), (), 0, high))(jnp.arange(count))
 
 
 def trajectory_returns(reward_fn: Callable, params, batch: Batch) -> jax.Array:
@@ -292,30 +313,44 @@ def trajectory_returns(reward_fn: Callable, params, batch: Batch) -> jax.Array:
     return jnp.sum(jnp.where(batch.mask, rewards, 0.0), axis=1)
 
 
-def objective(returns: jax.Array, log_w: jax.Array, demo_batch: int) -> tuple[jax.Array, jax.Array]:
-    """(L, log Z estimate): L = mean_demo R - log Z, log Z = logsumexp_j(log w_j + R_j) - log M."""
-    log_z = jax.nn.logsumexp(log_w + returns) - math.log(returns.shape[0])
-    return jnp.mean(returns[:demo_batch]) - log_z, log_z
+def objective(returns: jax.Array, log_w: jax.Array, demo_batch: int, valid: jax.Array | None = None
+              ) -> tuple[jax.Array, jax.Array]:
+    """(L, log Z estimate): L = mean_demo R - log Z, log Z = logsumexp_j(log w_j + R_j) - log M,
+    over the `valid` trajectories (all by default; the first `demo_batch` are demonstrations)."""
+    if valid is None:
+        valid = jnp.ones(returns.shape, bool)
+    count = jnp.sum(valid).astype(jnp.float32)
+    log_z = jax.nn.logsumexp(jnp.where(valid, log_w + returns, -jnp.inf)) - jnp.log(count)
+    demo_valid = valid[:demo_batch]
+    demo_mean = jnp.sum(jnp.where(demo_valid, returns[:demo_batch], 0.0)) / jnp.sum(demo_valid)
+    return demo_mean - log_z, log_z
+
+
+def _masked_mean(x, valid):
+    return jnp.sum(jnp.where(valid, x, 0.0)) / jnp.maximum(jnp.sum(valid), 1)
 
 
 def update(state: GCLState, key: jax.Array, hp: HParams, reward_fn: Callable, optimizer: optax.GradientTransformation,
            demos: DemoData, rescale: Callable, demo_batch: int, background_batch: int, pooling: str):
     """One Adam ascent step on L; returns (state, stats)."""
-    batch = sample_batch(key, demos, state.background, demo_batch, background_batch, rescale)
-    log_w = log_weights(state.log_q, batch, state.background.filled, demo_batch, background_batch, pooling,
+    batch = sample_batch(key, demos, state.background, demo_batch, background_batch, rescale,
+                         hp.demo_batch, hp.background_batch)
+    log_w = log_weights(state.log_q, batch, state.background.filled, hp.demo_batch, hp.background_batch, pooling,
                         hp.weight_temperature)
 
     def loss_fn(params):
         returns = trajectory_returns(reward_fn, params, batch)
-        value, log_z = objective(returns, log_w, demo_batch)
+        value, log_z = objective(returns, log_w, demo_batch, batch.valid)
         return -value, (returns, log_z)
 
     (loss, (returns, log_z)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
     direction, opt_state = optimizer.update(grads, state.opt_state, state.params)
     params = jax.tree_util.tree_map(lambda p, d: p - hp.learning_rate * d, state.params, direction)
-    stats = {"objective": -loss, "log_z": log_z, "ess": effective_sample_size(log_w),
-             "ess_z": effective_sample_size(log_w + returns),
-             "demo_return": jnp.mean(returns[:demo_batch]), "background_return": jnp.mean(returns[demo_batch:])}
+    masked = jnp.where(batch.valid, log_w, -jnp.inf)
+    stats = {"objective": -loss, "log_z": log_z, "ess": effective_sample_size(masked),
+             "ess_z": effective_sample_size(masked + returns),
+             "demo_return": _masked_mean(returns[:demo_batch], batch.valid[:demo_batch]),
+             "background_return": _masked_mean(returns[demo_batch:], batch.valid[demo_batch:])}
     return state.replace(params=params, opt_state=opt_state, num_updates=state.num_updates + 1), stats
 
 

@@ -20,8 +20,9 @@ class MetricsLogger:
     `episode_log` [K, C] rows (end step, return, info...) become `episodes`: a dict of lists with
     one entry per episode finished in the interval (for running medians over episodes)."""
 
-    def __init__(self, run_dir: str, seeds, tensorboard: bool = False, info_keys=()):
+    def __init__(self, run_dir: str, seeds, tensorboard: bool = False, info_keys=(), labels=None):
         self.columns = ("end_step", "return", *info_keys)
+        self.labels = labels or [{} for _ in seeds]  # per batch element: grid point and its values
         self.path = os.path.join(run_dir, "metrics.jsonl")
         self.seeds = list(seeds)
         self.file = open(self.path, "a")
@@ -32,12 +33,14 @@ class MetricsLogger:
                 from tensorboardX import SummaryWriter
             except ImportError:
                 raise ConfigError("train.tensorboard: needs tensorboardX (pip install -e '.[tensorboard]')") from None
-            self.writers = [SummaryWriter(os.path.join(run_dir, "tensorboard", f"seed_{s}")) for s in self.seeds]
+            self.writers = [SummaryWriter(os.path.join(run_dir, "tensorboard", f"point_{lab['point']}_seed_{s}"
+                                                       if "point" in lab else f"seed_{s}"))
+                            for s, lab in zip(self.seeds, self.labels)]
 
     def log(self, chunk_metrics: dict, wall_time: float) -> list[dict]:
         rows = []
         for i, seed in enumerate(self.seeds):
-            row = {"seed": seed}
+            row = {"seed": seed, **self.labels[i]}
             for key, value in chunk_metrics.items():
                 v = np.asarray(value)[i]
                 if key == "episode_log":
@@ -52,7 +55,7 @@ class MetricsLogger:
             self.file.write(json.dumps(row) + "\n")
             if self.writers:
                 for key, value in row.items():
-                    if key not in ("seed", "env_steps", "episodes_detail") and value is not None:
+                    if isinstance(value, (int, float)) and key not in ("seed", "env_steps", "point"):
                         self.writers[i].add_scalar(key, value, row["env_steps"])
         self.file.flush()
         return rows

@@ -35,7 +35,7 @@ import numpy as np
 from flax import struct
 
 from imarl_jax import distributions, gcl, networks, replay, vracer
-from imarl_jax.config import Config, cli_main, load_config, save_config
+from imarl_jax.config import Config, apply_overrides, cli_main, from_dict, load_config, save_config, to_plain
 
 
 @struct.dataclass
@@ -133,7 +133,9 @@ class Trainer:
         return None if self.demos is None else jax.tree_util.tree_map(jnp.asarray, self.demos)
 
     # -- initial state
-    def init(self, key: jax.Array) -> TrainState:
+    def init(self, key: jax.Array, hp: HParams | None = None) -> TrainState:
+        """A fresh training state; `hp` (default: the config's) seeds the ReF-ER state."""
+        hp = self.hparams() if hp is None else hp
         env, cfg = self.env, self.config
         e = cfg.train.num_envs
         k_params, k_env, key = jax.random.split(key, 3)
@@ -148,7 +150,7 @@ class Trainer:
             env_state=env_state, obs=obs,
             episodes=EpisodeTracker(returns=zeros_e, length=jnp.zeros((e,), jnp.int32),
                                     info={k: zeros_e for k in self.info_keys}),
-            refer=vracer.ReferState.init(self.hparams().vracer),
+            refer=vracer.ReferState.init(hp.vracer),
             scaler=Scaler(mean=jnp.zeros((env.obs_dim,)), std=jnp.ones((env.obs_dim,)), fitted=jnp.bool_(False)),
             key=key, env_steps=jnp.int32(0), metrics=self._zero_metrics(), gcl=gcl_state)
 
@@ -205,9 +207,12 @@ class Trainer:
         return self.updates_per_iteration * jnp.maximum(0, step - self.first_ready_iteration())
 
     # -- one iteration
-    def reward_due(self, step: jax.Array) -> jax.Array:
-        """A reward update at iteration `step` (unbatched, like the other schedule predicates)."""
-        e, every = self.config.train.num_envs, self.config.gcl.reward_every
+    def reward_due(self, step: jax.Array, every=None) -> jax.Array:
+        """A reward update at iteration `step` every `every` environment steps (default: the
+        config's, which is unbatched like the other schedule predicates; a sweep's traced
+        interval, a multiple of it, then masks the update per grid point)."""
+        e = self.config.train.num_envs
+        every = self.config.gcl.reward_every if every is None else every
         return (step >= self.first_ready_iteration()) & ((step + 1) * e // every != step * e // every)
 
     def iteration(self, state: TrainState, hp: HParams, step: jax.Array, demos: gcl.DemoData | None = None
@@ -241,8 +246,12 @@ class Trainer:
         state = jax.lax.cond(step == first, self._fit_scaler, lambda s, h: s, state, hp)
         if self.learns_reward:
             state = jax.lax.cond(step == first, lambda s: self._start_gcl(s, hp, step, demos), lambda s: s, state)
-            state = jax.lax.cond(self.reward_due(step), lambda s: self._reward_update(s, hp, k_reward, step, demos),
-                                 lambda s: s, state)
+            def reward_branch(s):
+                new = self._reward_update(s, hp, k_reward, step, demos)
+                mine = self.reward_due(step, hp.gcl.reward_every)
+                # Only leaves the update changed are selected (replay observations are not).
+                return jax.tree_util.tree_map(lambda a, b: b if a is b else jnp.where(mine, a, b), new, s)
+            state = jax.lax.cond(self.reward_due(step), reward_branch, lambda s: s, state)
         before = self.updates_before(step)
         every = cfg.replay.refresh_every
         refresh_due = (before + self.updates_per_iteration) // every != before // every
@@ -368,14 +377,17 @@ class Trainer:
                 demos: gcl.DemoData | None = None):
         """Run `num_iterations` iterations of seed-batched `states` (leading seed axis) in one
         lax.scan, starting at iteration index `step`; return the states (metric sums reset) and
-        the per-seed summary of the metrics accumulated during the chunk. `demos` (shared by all
-        seeds) is required when the reward is learned."""
+        the per-seed summary of the metrics accumulated during the chunk. `hp` is shared by all
+        seeds, or batched like the states (a hyper-parameter grid: `batch_hparams`). `demos`
+        (shared by all seeds) is required when the reward is learned."""
+        batch = states.env_steps.shape[0]
+        hp_axis = 0 if jax.tree_util.tree_leaves(hp)[0].shape[:1] == (batch,) else None
         if self.learns_reward and demos is None:
             raise ValueError("a GCL trainer needs the demonstrations: advance(..., demos=trainer.demo_data())")
 
         def body(carry, _):
             states, i = carry
-            states = jax.vmap(lambda s: self.iteration(s, hp, i, demos))(states)
+            states = jax.vmap(lambda s, h: self.iteration(s, h, i, demos), in_axes=(0, hp_axis))(states, hp)
             return (states, i + 1), None
 
         (states, _), _ = jax.lax.scan(body, (states, jnp.asarray(step, jnp.int32)), None, length=num_iterations)
@@ -452,9 +464,18 @@ def seeds_of(config: Config, num_seeds: int) -> list[int]:
     return list(range(config.train.seed, config.train.seed + num_seeds))
 
 
-def init_states(trainer: Trainer, seeds: Sequence[int]) -> TrainState:
+def init_states(trainer: Trainer, seeds: Sequence[int], hp: HParams | None = None) -> TrainState:
+    """States of `seeds` with a leading axis; `hp` shared, or batched like `seeds` (a grid)."""
     keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
-    return jax.jit(jax.vmap(trainer.init))(keys)
+    hp = trainer.hparams() if hp is None else hp
+    hp_axis = 0 if jax.tree_util.tree_leaves(hp)[0].shape[:1] == (len(seeds),) else None
+    return jax.jit(jax.vmap(trainer.init, in_axes=(0, hp_axis)))(keys, hp)
+
+
+def batch_hparams(points: Sequence[HParams], num_seeds: int) -> HParams:
+    """Grid points [G] x seeds [S] -> one HParams tree with a leading G*S axis (point-major)."""
+    stacked = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *points)
+    return jax.tree_util.tree_map(lambda x: jnp.repeat(x, num_seeds, axis=0), stacked)
 
 
 def make_advance(trainer: Trainer, num_iterations: int):
@@ -490,6 +511,14 @@ class NonFiniteError(RuntimeError):
     pass
 
 
+def _fetch(tree):
+    """Host copy of per-element metrics, gathered from every host in a multi-host run."""
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+        return multihost_utils.process_allgather(tree, tiled=True)
+    return jax.device_get(tree)
+
+
 def _non_finite(state: TrainState, rows: list[dict]) -> str | None:
     """What went non-finite, if anything: checked between chunks, before a checkpoint is written."""
     if not _finite(state.policy_params) or not all(np.isfinite(r["loss"]) for r in rows if r["loss"] is not None):
@@ -499,12 +528,37 @@ def _non_finite(state: TrainState, rows: list[dict]) -> str | None:
     return None
 
 
+def hparams_of(config: Config) -> HParams:
+    return HParams(vracer=vracer.HParams.from_config(config.vracer), gcl=gcl.HParams.from_config(config.gcl))
+
+
+def shard(tree, mesh):
+    """Place every leaf's leading (seed x grid point) axis across the mesh's devices."""
+    from jax.sharding import NamedSharding, PartitionSpec
+    return jax.device_put(tree, NamedSharding(mesh, PartitionSpec("batch")))
+
+
+def device_mesh(batch: int, echo=print):
+    """A 1-D mesh over every visible device (all hosts) when the batch divides evenly, else None."""
+    devices = jax.devices()
+    if len(devices) == 1:
+        return None
+    if batch % len(devices):
+        echo(f"note: {batch} seeds x grid points do not divide over {len(devices)} devices; using one device")
+        return None
+    return jax.sharding.Mesh(np.asarray(devices), ("batch",))
+
+
 def run(config: Config, out_dir: str, num_seeds: int = 1, resume: bool = False, progress: bool | None = None,
-        echo=print, time_limit_s: float | None = None) -> dict:
+        echo=print, time_limit_s: float | None = None, points: list[dict] | None = None,
+        point_configs: list[Config] | None = None) -> dict:
     """Train (or resume) a run directory; returns the summary dict that is also written to disk.
 
     With `time_limit_s` the run stops after the first chunk that ends past the limit, with a
-    checkpoint, so that `--resume` continues it (jobs with a wall-clock allowance)."""
+    checkpoint, so that `--resume` continues it (jobs with a wall-clock allowance). `points` and
+    their `point_configs` (from `sweep.plan`) make a grid of traced hyper-parameters: the batch
+    axis is then grid point x seed (point-major) and every metric row carries its point. The batch
+    axis is sharded over all visible devices when it divides evenly."""
     from imarl_jax import checkpoint, metrics as metrics_lib
 
     ensure_demos(config, echo)
@@ -513,20 +567,45 @@ def run(config: Config, out_dir: str, num_seeds: int = 1, resume: bool = False, 
     tc = config.train
     e = tc.num_envs
     os.makedirs(out_dir, exist_ok=True)
+    grid_path = os.path.join(out_dir, "grid.json")
+    if resume and os.path.exists(grid_path):
+        with open(grid_path) as f:
+            points = json.load(f)["points"]
+        point_configs = [from_dict(apply_overrides(to_plain(config), [f"{k}={json.dumps(v)}" for k, v in p.items()]))
+                         for p in points]
+    points = points or [{}]
+    point_configs = point_configs or [config]
+    base_seeds = seeds_of(config, num_seeds)
     if resume:
-        _, state, seeds = checkpoint.restore(out_dir, trainer=trainer)
+        with open(os.path.join(out_dir, "seeds.json")) as f:
+            base_seeds = json.load(f)
+        if os.path.exists(grid_path):
+            with open(grid_path) as f:
+                base_seeds = json.load(f)["seeds"]
+    element_seeds = [s for _ in points for s in base_seeds]
+    hp = batch_hparams([hparams_of(c) for c in point_configs], len(base_seeds))
+    mesh = device_mesh(len(element_seeds), echo)
+    if resume:
+        _, state, _ = checkpoint.restore(out_dir, trainer=trainer)
         save_config(config, os.path.join(out_dir, "config.yaml"))  # e.g. a raised train.total_steps
     else:
         save_config(config, os.path.join(out_dir, "config.yaml"))
-        seeds = seeds_of(config, num_seeds)
         with open(os.path.join(out_dir, "seeds.json"), "w") as f:
-            json.dump(seeds, f)
-        state = init_states(trainer, seeds)
-    hp = trainer.hparams()
+            json.dump(element_seeds, f)
+        if points != [{}]:
+            with open(grid_path, "w") as f:
+                json.dump({"points": points, "seeds": base_seeds}, f, indent=1)
+        state = init_states(trainer, element_seeds, hp)
+    if mesh is not None:
+        state, hp = shard(state, mesh), shard(hp, mesh)
+    seeds = element_seeds
+    labels = [{"point": i // len(base_seeds), "grid": points[i // len(base_seeds)]} if points != [{}] else {}
+              for i in range(len(element_seeds))]
     total_iterations = math.ceil(tc.total_steps / e)
     chunk = max(1, tc.log_every // e)
     done_iterations = int(np.asarray(state.env_steps)[0]) // e
-    logger = metrics_lib.MetricsLogger(out_dir, seeds, tensorboard=tc.tensorboard, info_keys=trainer.info_keys)
+    logger = metrics_lib.MetricsLogger(out_dir, seeds, tensorboard=tc.tensorboard, info_keys=trainer.info_keys,
+                                       labels=labels)
     show = tc.progress if progress is None else progress
     bar = metrics_lib.progress_bar(tc.total_steps, done_iterations * e, show)
     advances: dict[int, Any] = {}
@@ -539,7 +618,7 @@ def run(config: Config, out_dir: str, num_seeds: int = 1, resume: bool = False, 
         if n not in advances:
             advances[n] = make_advance(trainer, n)
         state, chunk_metrics = advances[n](state, hp, jnp.int32(done_iterations), demos)
-        chunk_metrics = jax.device_get(chunk_metrics)
+        chunk_metrics = _fetch(chunk_metrics)
         done_iterations += n
         env_steps = done_iterations * e
         rows = logger.log(chunk_metrics, wall_time=time.time() - start_wall)
@@ -582,9 +661,17 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--resume", default=None, metavar="RUN_DIR", help="continue a run from its last checkpoint")
     parser.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
                         help="checkpoint and stop after the chunk that passes this wall time (resume later)")
+    parser.add_argument("--sweep", action="append", default=[], metavar="SECTION.KEY=V1,V2,...",
+                        help="a grid axis (repeatable); see imarl_jax/sweep.py")
+    parser.add_argument("--distributed", action="store_true",
+                        help="jax.distributed.initialize() first (multi-host; one process per host)")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
     from envs.schema import ConfigError
+    if args.distributed:
+        jax.distributed.initialize()  # coordinator and process ids from the environment (SLURM, ...)
+    if args.sweep or (args.resume and os.path.exists(os.path.join(args.resume, "sweep.json"))):
+        return _sweep_main(args)
     if args.seeds < 1:
         raise ConfigError(f"--seeds: {args.seeds} is out of range; must be >= 1")
     if args.time_limit is not None and args.time_limit <= 0:
@@ -611,6 +698,40 @@ def main(argv: Sequence[str] | None = None) -> None:
           + f"\nfiles: {out}/ (config.yaml, metrics.jsonl, summary.json, export.npz, checkpoints/)", file=sys.stderr)
     print(json.dumps({"run_dir": out, "env_steps": summary["env_steps"], "finished": summary["finished"],
                       "wall_time_s": round(summary["wall_time_s"], 1), **reached}))
+
+
+def _sweep_main(args) -> None:
+    """Each group of the grid is one program, run (or resumed) in its own sub-directory."""
+    from imarl_jax import sweep
+    from imarl_jax.config import read_yaml
+    if args.resume:
+        out = args.resume
+        with open(os.path.join(out, "sweep.json")) as f:
+            saved = json.load(f)
+        data = apply_overrides(read_yaml(os.path.join(out, "base_config.yaml")), args.set)
+        grid = saved["grid"]
+    else:
+        data = apply_overrides(read_yaml(args.config or os.path.join(os.path.dirname(os.path.dirname(
+            os.path.abspath(__file__))), "configs", "quickstart.yaml")), args.set)
+        grid = sweep.parse_sweeps(args.sweep)
+        name = os.path.splitext(os.path.basename(args.config or "quickstart.yaml"))[0]
+        out = args.out or os.path.join("runs", name + "_sweep")
+    groups = sweep.plan(data, grid)  # validates every grid point before anything compiles
+    if not args.resume:
+        sweep.save_plan(out, groups, grid)
+        save_config(from_dict(data), os.path.join(out, "base_config.yaml"))
+    results = []
+    for g in groups:
+        group_dir = os.path.join(out, g.name)
+        resume = bool(args.resume) and os.path.exists(os.path.join(group_dir, "checkpoints"))
+        print(f"group {g.name}: {g.static or 'no static values'}, {len(g.points)} traced points x {args.seeds} seeds",
+              file=sys.stderr)
+        summary = run(g.config, group_dir, num_seeds=args.seeds, resume=resume,
+                      progress=False if args.no_progress else None, time_limit_s=args.time_limit,
+                      points=g.points, point_configs=g.point_configs)
+        results.append({"dir": group_dir, "static": g.static, "finished": summary["finished"],
+                        "wall_time_s": round(summary["wall_time_s"], 1)})
+    print(json.dumps({"run_dir": out, "groups": results}))
 
 
 def _fmt(values) -> str:

@@ -1,0 +1,151 @@
+"""Sweeps: grid planning, a grid point equals the same point run alone, sharded equals unsharded."""
+
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+from imarl_jax import checkpoint, config as cfg, sweep, train
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+TINY = ["env.num_fish=4", "env.num_neighbours=2", "env.episode_length=10", "train.num_envs=2",
+        "train.total_steps=80", "train.log_every=40", "train.checkpoint_every=80", "train.progress=false",
+        "replay.capacity=80", "replay.start_size=20", "replay.refresh_every=5", "vracer.batch_size=4",
+        "networks.policy_width=8"]
+
+
+def tiny_data(*extra):
+    return cfg.apply_overrides({}, [*TINY, *extra])
+
+
+def test_plan_splits_traced_and_static_values():
+    grid = sweep.parse_sweeps(["vracer.learning_rate=1e-4,3e-4", "gcl.reward_every=1000,5000,15000",
+                               "networks.reward_width=32,64", "gcl.demo_batch=1,4,16"])
+    groups = sweep.plan(tiny_data(), grid)
+    assert len(groups) == 2 and [g.static for g in groups] == [{"networks.reward_width": 32},
+                                                                {"networks.reward_width": 64}]
+    g = groups[0]
+    assert len(g.points) == 2 * 3 * 3
+    assert g.config.gcl.reward_every == 1000 and g.config.gcl.demo_batch == 16  # gcd and max
+    assert g.config.networks.reward_width == 32
+    assert {p["gcl.reward_every"] for p in g.points} == {1000, 5000, 15000}
+    assert g.point_configs[-1].gcl.demo_batch == 16 and g.point_configs[0].vracer.learning_rate == 1e-4
+
+
+def test_plan_rejects_a_bad_value_before_compiling():
+    with pytest.raises(cfg.ConfigError, match="vracer.gamma"):
+        sweep.plan(tiny_data(), sweep.parse_sweeps(["vracer.gamma=0.9,2.0"]))
+    with pytest.raises(cfg.ConfigError, match="given twice"):
+        sweep.parse_sweeps(["vracer.beta=0.1", "vracer.beta=0.2"])
+
+
+def _final_params(run_dir):
+    export = checkpoint.load_export(run_dir)
+    return export, jax.tree_util.tree_leaves(export["policy_params"])
+
+
+def test_grid_points_equal_the_same_points_run_alone(tmp_path):
+    data = tiny_data()
+    groups = sweep.plan(data, sweep.parse_sweeps(["vracer.learning_rate=1e-4,1e-3", "vracer.beta=0.3,0.5"]))
+    (g,) = groups
+    train.run(g.config, str(tmp_path / "grid"), num_seeds=2, progress=False, points=g.points,
+              point_configs=g.point_configs)
+    _, grid_leaves = _final_params(str(tmp_path / "grid"))
+    rows = [json.loads(line) for line in open(tmp_path / "grid" / "metrics.jsonl")]
+    assert {r["point"] for r in rows} == {0, 1, 2, 3} and rows[0]["grid"] == g.points[0]
+    point = 3  # learning rate 1e-3, beta 0.5
+    alone = cfg.from_dict(cfg.apply_overrides(data, ["vracer.learning_rate=1e-3", "vracer.beta=0.5"]))
+    train.run(alone, str(tmp_path / "alone"), num_seeds=2, progress=False)
+    _, alone_leaves = _final_params(str(tmp_path / "alone"))
+    for a, b in zip(grid_leaves, alone_leaves):
+        np.testing.assert_allclose(a[2 * point:2 * point + 2], b, rtol=2e-5, atol=1e-7)
+
+
+def test_traced_reward_interval_equals_the_static_one(tmp_path):
+    """A grid point with reward_every 6 on a gcd-2 schedule is the run with reward_every 6."""
+    demos = str(tmp_path / "demos.npz")
+    irl = ["gcl.enabled=true", f"gcl.demos={demos}", "gcl.demo_episodes=3", "gcl.demo_min_rotation=0.0",
+           "gcl.background_size=12", "gcl.demo_batch=4", "gcl.background_batch=4", "gcl.learning_rate=0.01",
+           "networks.reward_width=8", "train.total_steps=120"]
+    data = tiny_data(*irl)
+    (g,) = sweep.plan(data, sweep.parse_sweeps(["gcl.reward_every=4,6"]))
+    assert g.config.gcl.reward_every == 2
+    train.run(g.config, str(tmp_path / "grid"), num_seeds=1, progress=False, points=g.points,
+              point_configs=g.point_configs, echo=lambda *a: None)
+    export = checkpoint.load_export(str(tmp_path / "grid"))
+    point = g.points.index({"gcl.reward_every": 6})
+    alone = cfg.from_dict(cfg.apply_overrides(data, ["gcl.reward_every=6"]))
+    train.run(alone, str(tmp_path / "alone"), num_seeds=1, progress=False)
+    single = checkpoint.load_export(str(tmp_path / "alone"))
+    assert int(export["reward_updates"][point]) == int(single["reward_updates"][0]) == (120 // 2 - 9) // 3
+    # Same updates at the same steps; the batched program reduces in another float order, which
+    # Adam at learning rate 0.01 amplifies to ~0.2% after 17 updates (a wrong schedule or mask
+    # changes the count above and the parameters by far more).
+    for a, b in zip(jax.tree_util.tree_leaves(export["reward_params"]), jax.tree_util.tree_leaves(single["reward_params"])):
+        np.testing.assert_allclose(a[point], b[0], rtol=2e-2, atol=1e-4)
+
+
+def test_traced_minibatch_sizes_equal_the_static_ones():
+    """A demo/background batch traced below its static size samples and scores exactly what a
+    program of that size does."""
+    from imarl_jax import gcl, networks
+    key = jax.random.PRNGKey(0)
+    demos = gcl.DemoData(obs=jax.random.normal(key, (3, 6, 2, 4)), action=jax.random.uniform(key, (3, 6, 2, 1)),
+                         length=jax.numpy.full((3,), 6, jax.numpy.int32))
+    bg = gcl.init_background(3, 6, 2, 4, 1, {"w": jax.numpy.zeros(1)})
+    bg = bg.replace(obs=jax.random.normal(jax.random.PRNGKey(1), bg.obs.shape), length=jax.numpy.full((3,), 6),
+                    filled=jax.numpy.int32(3))
+    log_q = jax.random.normal(jax.random.PRNGKey(2), (4, 3 * 2 + 3 * 2)) * 30
+    net = networks.Reward(widths=(5,), output_scale=1.0)
+    params = net.init(key, jax.numpy.zeros((4,)))
+    reward_fn = lambda p, o, a: net.apply(p, o)  # noqa: E731
+    opt = gcl.make_optimizer(cfg.GclConfig())
+
+    def one(static_m1, m1, m2_static, m2):
+        state = gcl.GCLState(params=params, opt_state=opt.init(params), controller=None, background=bg, log_q=log_q,
+                             num_updates=jax.numpy.int32(0))
+        hp = gcl.HParams(learning_rate=jax.numpy.float32(0.1), weight_temperature=jax.numpy.float32(1.0),
+                         reward_every=jax.numpy.int32(1), demo_batch=jax.numpy.int32(m1),
+                         background_batch=jax.numpy.int32(m2))
+        new, stats = gcl.update(state, jax.random.PRNGKey(3), hp, reward_fn, opt, demos, lambda x: x, static_m1,
+                                m2_static, "full")
+        return new, stats
+
+    small, s_small = one(2, 2, 3, 3)
+    masked, s_masked = one(5, 2, 4, 3)
+    for key_ in ("objective", "log_z", "demo_return", "background_return", "ess"):
+        assert float(s_small[key_]) == pytest.approx(float(s_masked[key_]), rel=1e-5, abs=1e-6), key_
+    for a, b in zip(jax.tree_util.tree_leaves(small.params), jax.tree_util.tree_leaves(masked.params)):
+        np.testing.assert_allclose(a, b, rtol=1e-3, atol=1e-6)  # per-device programs fuse differently
+
+
+SHARDED = """
+import json, sys
+sys.path.insert(0, {root!r})
+import jax
+assert len(jax.devices()) == 4, jax.devices()
+from imarl_jax import config as cfg, sweep, train
+data = cfg.apply_overrides({{}}, {tiny!r})
+(g,) = sweep.plan(data, sweep.parse_sweeps(["vracer.learning_rate=1e-4,1e-3"]))
+train.run(g.config, {out!r}, num_seeds=2, progress=False, points=g.points, point_configs=g.point_configs)
+print("SHARDED_OK")
+"""
+
+
+def test_sharded_over_four_host_devices_equals_unsharded(tmp_path):
+    script = SHARDED.format(root=ROOT, tiny=TINY, out=str(tmp_path / "sharded"))
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4", "JAX_PLATFORMS": "cpu"}
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=600,
+                          check=False)
+    assert "SHARDED_OK" in proc.stdout, proc.stderr[-2000:]
+    (g,) = sweep.plan(tiny_data(), sweep.parse_sweeps(["vracer.learning_rate=1e-4,1e-3"]))
+    train.run(g.config, str(tmp_path / "single"), num_seeds=2, progress=False, points=g.points,
+              point_configs=g.point_configs)
+    _, sharded = _final_params(str(tmp_path / "sharded"))
+    _, single = _final_params(str(tmp_path / "single"))
+    for a, b in zip(sharded, single):
+        np.testing.assert_allclose(a, b, rtol=1e-3, atol=1e-6)  # per-device programs fuse differently
