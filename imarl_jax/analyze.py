@@ -170,6 +170,40 @@ def analyze(run_dir: str, seed: int = 0, out: str | None = None, episodes: int =
     return {"report": report, "figures": figures, "numbers": os.path.join(out, "numbers.json")}
 
 
+def analyze_sweep(run_dir: str, out: str | None = None) -> dict:
+    """Final metric (rotation on the swarm, else the return) of every grid point and seed against
+    each swept value, over all groups of the sweep."""
+    out = out or os.path.join(run_dir, "report")
+    os.makedirs(out, exist_ok=True)
+    with open(os.path.join(run_dir, "sweep.json")) as f:
+        plan = json.load(f)
+    finals = []  # (values of the point, final metric)
+    metric = None
+    for group in plan["groups"]:
+        group_dir = os.path.join(run_dir, group["dir"])
+        if not os.path.exists(os.path.join(group_dir, "metrics.jsonl")):
+            continue
+        rows = metrics_lib.read(group_dir)
+        last = max(r["env_steps"] for r in rows)
+        for r in rows:
+            if r["env_steps"] != last:
+                continue
+            metric = metric or ("rotation" if "rotation" in r else "episode_return")
+            finals.append(({**group["static"], **r.get("grid", {})}, r.get(metric)))
+    figures = {}
+    for key, values in plan["grid"].items():
+        per_value = [[m for point, m in finals if point.get(key) == v and m is not None] for v in values]
+        fig = plots.sweep_values(key, values, per_value, metric or "metric")
+        path = os.path.join(out, f"sweep_{key.replace('.', '_')}.png")
+        fig.savefig(path, dpi=90)
+        plots.plt.close(fig)
+        figures[key] = path
+    numbers = {"run": run_dir, "metric": metric, "points": [{"values": p, metric or "metric": m} for p, m in finals]}
+    with open(os.path.join(out, "sweep.json"), "w") as f:
+        json.dump(numbers, f, indent=1)
+    return {"figures": figures, "numbers": os.path.join(out, "sweep.json")}
+
+
 def write_html(path: str, run_dir: str, config, numbers: dict, figures: dict[str, str]) -> str:
     """One self-contained page: figures inlined as base64, then the config and the numbers."""
     parts = [f"<html><head><meta charset='utf-8'><title>{html.escape(run_dir)}</title></head><body>",
@@ -205,6 +239,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     if args.episodes < 1:
         from envs.schema import ConfigError
         raise ConfigError("--episodes: must be >= 1")
+    if os.path.exists(os.path.join(args.run, "sweep.json")):
+        result = analyze_sweep(args.run, args.out)
+        print(json.dumps({"sweep": result["numbers"], "figures": sorted(result["figures"].values())}))
+        return
     result = analyze(args.run, args.seed, args.out, args.episodes, animation=not args.no_animation)
     print(json.dumps({"report": result["report"], "figures": sorted(result["figures"])}))
 

@@ -165,6 +165,25 @@ def validation(steps: np.ndarray, env_return: np.ndarray, learned_return: np.nda
     return fig
 
 
+def sweep_values(key: str, values: Sequence, finals: Sequence[Sequence[float]], metric: str):
+    """Final metric against one swept value: every (point, seed) as a dot, the mean as a line."""
+    fig, ax = plt.subplots(figsize=(5.0, 3.6))
+    numeric = all(isinstance(v, (int, float)) for v in values)
+    xs = np.asarray(values, float) if numeric else np.arange(len(values))
+    for x, ys in zip(xs, finals):
+        ax.plot([x] * len(ys), ys, "o", color="tab:blue", alpha=0.4, markersize=4)
+    ax.plot(xs, [np.mean(y) if len(y) else np.nan for y in finals], "-", color="tab:red", label="mean")
+    if not numeric:
+        ax.set_xticks(xs, [str(v) for v in values])
+    ax.set_xlabel(key)
+    ax.set_ylabel(f"final {metric}")
+    ax.set_title(f"Sweep: final {metric} against {key}", fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
 def animate(positions: np.ndarray, headings: np.ndarray, path: str, every: int = 10, fps: int = 15) -> str:
     """A GIF of one episode in 3-D (positions, headings [T, N, 3]), every `every`-th step."""
     from matplotlib.animation import FuncAnimation, PillowWriter

@@ -74,6 +74,15 @@ def parse_sweeps(texts: Sequence[str]) -> dict[str, list]:
     return grid
 
 
+def grid_from_config(section: Any) -> dict[str, list]:
+    """The optional top-level `sweep:` mapping of a config file: {section.key: [values]}."""
+    if section is None:
+        return {}
+    if not isinstance(section, dict) or not all(isinstance(v, list) and v for v in section.values()):
+        raise ConfigError("sweep: expected a mapping of section.key to a non-empty list of values")
+    return {str(k): list(v) for k, v in section.items()}
+
+
 def _override(key: str, value: Any) -> str:
     return f"{key}={json.dumps(value)}"
 

@@ -670,7 +670,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     from envs.schema import ConfigError
     if args.distributed:
         jax.distributed.initialize()  # coordinator and process ids from the environment (SLURM, ...)
-    if args.sweep or (args.resume and os.path.exists(os.path.join(args.resume, "sweep.json"))):
+    from imarl_jax.config import read_yaml
+    in_file = not args.resume and "sweep" in read_yaml(args.config or os.path.join(
+        os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "configs", "quickstart.yaml"))
+    if args.sweep or in_file or (args.resume and os.path.exists(os.path.join(args.resume, "sweep.json"))):
         return _sweep_main(args)
     if args.seeds < 1:
         raise ConfigError(f"--seeds: {args.seeds} is out of range; must be >= 1")
@@ -711,9 +714,12 @@ def _sweep_main(args) -> None:
         data = apply_overrides(read_yaml(os.path.join(out, "base_config.yaml")), args.set)
         grid = saved["grid"]
     else:
-        data = apply_overrides(read_yaml(args.config or os.path.join(os.path.dirname(os.path.dirname(
-            os.path.abspath(__file__))), "configs", "quickstart.yaml")), args.set)
-        grid = sweep.parse_sweeps(args.sweep)
+        data = read_yaml(args.config or os.path.join(os.path.dirname(os.path.dirname(
+            os.path.abspath(__file__))), "configs", "quickstart.yaml"))
+        grid = sweep.grid_from_config(data.pop("sweep", None))
+        for key, values in sweep.parse_sweeps(args.sweep).items():
+            grid[key] = values  # the command line wins over the file
+        data = apply_overrides(data, args.set)
         name = os.path.splitext(os.path.basename(args.config or "quickstart.yaml"))[0]
         out = args.out or os.path.join("runs", name + "_sweep")
     groups = sweep.plan(data, grid)  # validates every grid point before anything compiles

@@ -149,3 +149,13 @@ def test_sharded_over_four_host_devices_equals_unsharded(tmp_path):
     _, single = _final_params(str(tmp_path / "single"))
     for a, b in zip(sharded, single):
         np.testing.assert_allclose(a, b, rtol=1e-3, atol=1e-6)  # per-device programs fuse differently
+
+
+def test_sweep_section_of_a_config_file():
+    from imarl_jax.config import read_yaml
+    data = read_yaml(os.path.join(ROOT, "configs", "swarm_irl_sweep.yaml"))
+    grid = sweep.grid_from_config(data.pop("sweep"))
+    groups = sweep.plan(data, grid)
+    assert len(groups) == 3 and sum(len(g.points) for g in groups) == 144
+    with pytest.raises(cfg.ConfigError, match="sweep"):
+        sweep.grid_from_config({"vracer.beta": 0.3})
