@@ -10,6 +10,7 @@ rewards[t] is the environment reward of that transition.
 
     python -m imarl_jax.demos swarm --num 50 --min-rotation 0.8 --seed 0 --out data/swarm_milling.npz
     python -m imarl_jax.demos swarm --tune ...   # CMA-ES on the radii first (SPEC section 1)
+    python -m imarl_jax.demos from-run --run runs/NAME --episodes 100 --out data/NAME_expert.npz
 """
 
 from __future__ import annotations
@@ -254,6 +255,34 @@ def make_swarm_demos(out: str, num: int = 50, min_rotation: float = 0.8, seed: i
     return out
 
 
+def record_from_run(run_dir: str, out: str, episodes: int, seed_index: int = 0, key: int = 0) -> str:
+    """Demonstrations from a trained policy's mean action (an expert made by RL), in the file
+    format above; episodes that terminate early are padded and carry `lengths`."""
+    from imarl_jax import evaluate
+    trainer, params, scaler, seeds, export = evaluate.load_policy(run_dir, seed_index)
+    traj = jax.device_get(evaluate.rollout_mean_policy(trainer, params, scaler, jax.random.PRNGKey(key), episodes,
+                                                       record=True))
+    done = np.asarray(traj["done"])
+    alive = np.cumsum(done, axis=1) - done == 0               # steps up to and including the first done
+    lengths = alive.sum(axis=1).astype(np.int32)
+    arrays = {"obs": np.asarray(traj["obs"], np.float32), "actions": np.asarray(traj["action"], np.float32),
+              "rewards": np.where(alive[..., None], np.asarray(traj["reward"], np.float32), 0.0).astype(np.float32),
+              "lengths": lengths}
+    env = trainer.env
+    if trainer.config.env.name == "swarm":
+        positions, headings = np.asarray(traj["positions"], np.float32), np.asarray(traj["headings"], np.float32)
+        arrays.update(positions=positions, headings=headings,
+                      rotation=np.asarray(jax.vmap(swarm.rotation)(positions, headings), np.float32),
+                      polarization=np.asarray(jax.vmap(swarm.polarization)(headings), np.float32))
+    meta = {"env": {"name": trainer.config.env.name, **dataclasses.asdict(env.params)},
+            "source_run": os.path.abspath(run_dir), "source_seed": seeds[seed_index],
+            "source_env_steps": int(np.asarray(export["env_steps"])[seed_index]), "policy": "mean action",
+            "rollout_key": key, "returns": arrays["rewards"].mean(axis=2).sum(axis=1).tolist(),
+            "package_version": __version__}
+    save(out, arrays, meta)
+    return out
+
+
 def _parse_env_sets(sets: Sequence[str]) -> dict:
     data = apply_overrides({}, sets)
     unknown = [k for k in data if k != "env"]
@@ -278,7 +307,22 @@ def main(argv: Sequence[str] | None = None) -> None:
     sw.add_argument("--batch", type=int, default=32, help="candidate episodes simulated in parallel")
     sw.add_argument("--set", action="append", default=[], metavar="env.KEY=VALUE")
     sw.add_argument("--no-progress", action="store_true")
+    fr = sub.add_parser("from-run", help="record demonstrations from a trained policy (its mean action)")
+    fr.add_argument("--run", required=True)
+    fr.add_argument("--seed", type=int, default=0, help="index of the seed within the run")
+    fr.add_argument("--episodes", type=int, default=100)
+    fr.add_argument("--out", required=True)
+    fr.add_argument("--key", type=int, default=0, help="random key of the rollouts (resets, noise)")
     args = parser.parse_args(argv)
+    if args.command == "from-run":
+        if args.episodes < 1:
+            raise ConfigError("--episodes must be >= 1")
+        path = record_from_run(args.run, args.out, args.episodes, args.seed, args.key)
+        demos = load(path)
+        print(json.dumps({"out": path, "episodes": demos.num_episodes,
+                          "return_mean": float(np.mean(demos.meta["returns"])),
+                          "length_mean": float(demos.lengths.mean())}))
+        return
     if args.num < 1 or args.batch < 1 or args.generations < 1:
         raise ConfigError("--num, --batch and --generations must be >= 1")
     if not 0.0 <= args.min_rotation < 1.0:

@@ -145,3 +145,16 @@ def test_analyze_cli_writes_the_report(irl_run, tmp_path, capsys):
     rows = [json.loads(line) for line in open(os.path.join(run_dir, "metrics.jsonl"))]
     detail = rows[-1]["episodes_detail"]
     assert len(detail["return"]) == len(detail["end_step"]) == len(detail["rotation"]) == 4  # 20 iterations x 2 envs / T 10
+
+
+def test_demos_from_run_records_the_policy_in_the_demo_format(irl_run, tmp_path, capsys):
+    _, run_dir, _ = irl_run
+    out = str(tmp_path / "expert.npz")
+    demos_lib.main(["from-run", "--run", run_dir, "--seed", "1", "--episodes", "2", "--out", out])
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    d = demos_lib.load(out, env_name="swarm", num_agents=4)
+    assert d.obs.shape == (2, 10, 4, d.obs.shape[-1]) and summary["episodes"] == 2
+    assert np.all(d.lengths == 10) and d.meta["source_seed"] == 1
+    np.testing.assert_allclose(d.rewards.mean(axis=2).sum(axis=1), np.asarray(d.meta["returns"]), rtol=1e-5)
+    # The global reward is the rotation after each step over T (10); the recorded rotation is that of s_t.
+    np.testing.assert_allclose(10 * d.rewards[:, :-1].mean(axis=2), d.extras["rotation"][:, 1:], rtol=1e-4, atol=1e-5)
