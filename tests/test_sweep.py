@@ -48,14 +48,23 @@ def _final_params(run_dir):
     return export, jax.tree_util.tree_leaves(export["policy_params"])
 
 
-def test_grid_points_equal_the_same_points_run_alone(tmp_path):
+GRID = ["vracer.learning_rate=1e-4,1e-3", "vracer.beta=0.3,0.5"]
+
+
+@pytest.fixture(scope="module")
+def grid_run(tmp_path_factory):
+    """4 traced points x 2 seeds on one device (also the reference of the sharded run)."""
+    out = tmp_path_factory.mktemp("grid") / "grid"
+    (g,) = sweep.plan(tiny_data(), sweep.parse_sweeps(GRID))
+    train.run(g.config, str(out), num_seeds=2, progress=False, points=g.points, point_configs=g.point_configs)
+    return g, out
+
+
+def test_grid_points_equal_the_same_points_run_alone(grid_run, tmp_path):
     data = tiny_data()
-    groups = sweep.plan(data, sweep.parse_sweeps(["vracer.learning_rate=1e-4,1e-3", "vracer.beta=0.3,0.5"]))
-    (g,) = groups
-    train.run(g.config, str(tmp_path / "grid"), num_seeds=2, progress=False, points=g.points,
-              point_configs=g.point_configs)
-    _, grid_leaves = _final_params(str(tmp_path / "grid"))
-    rows = [json.loads(line) for line in open(tmp_path / "grid" / "metrics.jsonl")]
+    g, grid_dir = grid_run
+    _, grid_leaves = _final_params(str(grid_dir))
+    rows = [json.loads(line) for line in open(grid_dir / "metrics.jsonl")]
     assert {r["point"] for r in rows} == {0, 1, 2, 3} and rows[0]["grid"] == g.points[0]
     point = 3  # learning rate 1e-3, beta 0.5
     alone = cfg.from_dict(cfg.apply_overrides(data, ["vracer.learning_rate=1e-3", "vracer.beta=0.5"]))
@@ -130,23 +139,20 @@ import jax
 assert len(jax.devices()) == 4, jax.devices()
 from imarl_jax import config as cfg, sweep, train
 data = cfg.apply_overrides({{}}, {tiny!r})
-(g,) = sweep.plan(data, sweep.parse_sweeps(["vracer.learning_rate=1e-4,1e-3"]))
+(g,) = sweep.plan(data, sweep.parse_sweeps({grid!r}))
 train.run(g.config, {out!r}, num_seeds=2, progress=False, points=g.points, point_configs=g.point_configs)
 print("SHARDED_OK")
 """
 
 
-def test_sharded_over_four_host_devices_equals_unsharded(tmp_path):
-    script = SHARDED.format(root=ROOT, tiny=TINY, out=str(tmp_path / "sharded"))
+def test_sharded_over_four_host_devices_equals_unsharded(grid_run, tmp_path):
+    script = SHARDED.format(root=ROOT, tiny=TINY, grid=GRID, out=str(tmp_path / "sharded"))
     env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4", "JAX_PLATFORMS": "cpu"}
     proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=600,
                           check=False)
     assert "SHARDED_OK" in proc.stdout, proc.stderr[-2000:]
-    (g,) = sweep.plan(tiny_data(), sweep.parse_sweeps(["vracer.learning_rate=1e-4,1e-3"]))
-    train.run(g.config, str(tmp_path / "single"), num_seeds=2, progress=False, points=g.points,
-              point_configs=g.point_configs)
     _, sharded = _final_params(str(tmp_path / "sharded"))
-    _, single = _final_params(str(tmp_path / "single"))
+    _, single = _final_params(str(grid_run[1]))
     for a, b in zip(sharded, single):
         np.testing.assert_allclose(a, b, rtol=1e-3, atol=1e-6)  # per-device programs fuse differently
 
