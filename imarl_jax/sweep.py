@@ -83,7 +83,8 @@ def grid_from_config(section: Any) -> dict[str, list]:
     return {str(k): list(v) for k, v in section.items()}
 
 
-def _override(key: str, value: Any) -> str:
+def override(key: str, value: Any) -> str:
+    """One `--set` text that sets `key` to `value` exactly (JSON is valid YAML)."""
     return f"{key}={json.dumps(value)}"
 
 
@@ -98,10 +99,10 @@ def plan(data: dict, grid: dict[str, list]) -> list[Group]:
     for index, combo in enumerate(itertools.product(*static.values()) if static else [()]):
         fixed = dict(zip(static, combo))
         points = [dict(zip(traced, c)) for c in itertools.product(*traced.values())] if traced else [{}]
-        point_configs = [from_dict(apply_overrides(data, [_override(k, v) for k, v in {**fixed, **p}.items()]))
+        point_configs = [from_dict(apply_overrides(data, [override(k, v) for k, v in {**fixed, **p}.items()]))
                          for p in points]
         cover = {k: _STATIC_COVER[k]([int(p[k]) for p in points]) for k in traced if k in _STATIC_COVER}
-        config = from_dict(apply_overrides(data, [_override(k, v) for k, v in {**fixed, **cover}.items()]))
+        config = from_dict(apply_overrides(data, [override(k, v) for k, v in {**fixed, **cover}.items()]))
         name = "group_" + str(index) if static else "."
         groups.append(Group(name=name, static=fixed, config=config, points=points, point_configs=point_configs))
     return groups

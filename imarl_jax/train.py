@@ -35,7 +35,8 @@ import numpy as np
 from flax import struct
 
 from imarl_jax import distributions, gcl, networks, replay, vracer
-from imarl_jax.config import Config, apply_overrides, cli_main, from_dict, load_config, save_config, to_plain
+from imarl_jax.config import (DEFAULT_CONFIG, Config, apply_overrides, cli_main, from_dict, load_config,
+                              save_config, to_plain)
 
 
 @struct.dataclass
@@ -126,8 +127,7 @@ class Trainer:
         return self.config.gcl.background_size // self.env.num_agents
 
     def hparams(self) -> HParams:
-        return HParams(vracer=vracer.HParams.from_config(self.config.vracer),
-                       gcl=gcl.HParams.from_config(self.config.gcl))
+        return hparams_of(self.config)
 
     def demo_data(self) -> gcl.DemoData | None:
         return None if self.demos is None else jax.tree_util.tree_map(jnp.asarray, self.demos)
@@ -571,7 +571,8 @@ def run(config: Config, out_dir: str, num_seeds: int = 1, resume: bool = False, 
     if resume and os.path.exists(grid_path):
         with open(grid_path) as f:
             points = json.load(f)["points"]
-        point_configs = [from_dict(apply_overrides(to_plain(config), [f"{k}={json.dumps(v)}" for k, v in p.items()]))
+        from imarl_jax import sweep
+        point_configs = [from_dict(apply_overrides(to_plain(config), [sweep.override(k, v) for k, v in p.items()]))
                          for p in points]
     points = points or [{}]
     point_configs = point_configs or [config]
@@ -671,8 +672,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     if args.distributed:
         jax.distributed.initialize()  # coordinator and process ids from the environment (SLURM, ...)
     from imarl_jax.config import read_yaml
-    in_file = not args.resume and "sweep" in read_yaml(args.config or os.path.join(
-        os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "configs", "quickstart.yaml"))
+    in_file = not args.resume and "sweep" in read_yaml(args.config or DEFAULT_CONFIG)
     if args.sweep or in_file or (args.resume and os.path.exists(os.path.join(args.resume, "sweep.json"))):
         return _sweep_main(args)
     if args.seeds < 1:
@@ -714,8 +714,7 @@ def _sweep_main(args) -> None:
         data = apply_overrides(read_yaml(os.path.join(out, "base_config.yaml")), args.set)
         grid = saved["grid"]
     else:
-        data = read_yaml(args.config or os.path.join(os.path.dirname(os.path.dirname(
-            os.path.abspath(__file__))), "configs", "quickstart.yaml"))
+        data = read_yaml(args.config or DEFAULT_CONFIG)
         grid = sweep.grid_from_config(data.pop("sweep", None))
         for key, values in sweep.parse_sweeps(args.sweep).items():
             grid[key] = values  # the command line wins over the file
