@@ -35,7 +35,7 @@ CONFIGS = {"forward_rl": "configs/swarm_rl.yaml", "irl": "configs/swarm_irl.yaml
 
 def time_reward_update(trainer, state, hp, demos, repeats: int = 5) -> float:
     """Seconds per reward update of seed-batched states, measured on its own."""
-    step = jax.numpy.int32(trainer.first_ready_iteration() + 1)
+    step = jax.numpy.int32(trainer.learning_starts())
     update = jax.jit(jax.vmap(lambda s, k: trainer._reward_update(s, hp, k, step, demos)))
     keys = jax.random.split(jax.random.PRNGKey(0), state.env_steps.shape[0])
     jax.block_until_ready(update(state, keys))
@@ -52,7 +52,7 @@ def measure(config, seeds: int, iterations: int, case: str) -> dict:
     demos = trainer.demo_data()
     state = train.init_states(trainer, list(range(seeds)))
     per_seed = state_bytes(state) // seeds
-    warm = trainer.first_ready_iteration() + 1  # fill replay to start_size and fit the scaler
+    warm = trainer.learning_starts()  # fill replay to start_size and fit the scaler
     state, _ = train.make_advance(trainer, warm)(state, hp, jax.numpy.int32(0), demos)
     advance = train.make_advance(trainer, iterations)
     start = time.perf_counter()

@@ -140,6 +140,9 @@ class Config:
             if self.gcl.background_size < agents:
                 raise ConfigError(f"gcl.background_size: {self.gcl.background_size} is out of range; must be >= "
                                   f"the agents of one episode ({agents})")
+            if self.gcl.reward_every % self.train.num_envs:
+                raise ConfigError(f"gcl.reward_every: {self.gcl.reward_every} must be a multiple of train.num_envs "
+                                  f"({self.train.num_envs})")
             if self.replay.capacity // self.train.num_envs < self.env.make().episode_length:
                 raise ConfigError("replay.capacity: must hold at least one whole episode per environment for GCL")
         usable = (self.replay.capacity // self.train.num_envs) * self.train.num_envs

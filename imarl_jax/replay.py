@@ -104,9 +104,14 @@ def init(capacity: int, num_envs: int, num_agents: int, obs_dim: int, act_dim: i
 
 
 def insert(mem: ReplayMemory, obs, action, mu_mean, mu_std, reward, value, terminated, truncated,
-           final_obs, final_value) -> ReplayMemory:
-    """Write one time step of every environment ([E, N, ...]; terminated/truncated [E])."""
-    row = mem.cursor
+           final_obs, final_value, row=None) -> ReplayMemory:
+    """Write one time step of every environment ([E, N, ...]; terminated/truncated [E]).
+
+    `row` is where it goes, `mem.cursor` by default. A trainer whose seeds run in lockstep passes
+    the row computed from its unbatched iteration index: under the seed vmap a batched cursor
+    turns every write into a scatter, which XLA copies whole replay fields around (O(capacity)
+    per iteration), while an unbatched row stays an in-place dynamic-update-slice."""
+    row = mem.cursor if row is None else row
     env_index = jnp.arange(mem.num_envs)
     slot = mem.final_cursor
     keep = lambda new, old: jnp.where(truncated.reshape((-1,) + (1,) * (new.ndim - 1)), new, old)  # noqa: E731

@@ -4,15 +4,15 @@
     state = trainer.init(jax.random.PRNGKey(0))            # or jax.vmap(trainer.init)(keys)
     state, metrics = trainer.advance(state, hparams, 100)  # 100 iterations inside lax.scan
 
-One iteration: act in E environments (automatic reset), store the time step, run the policy
-updates once replay holds `start_size` steps (fitting the state rescaling the first time), advance
-the ReF-ER schedules, refresh the V-tbc targets at amortised intervals, accumulate metrics.
-With `gcl.enabled` (IMARL) the same iteration also learns the reward: once replay is ready the
-demonstration controller is fitted and the background set seeded from replay; every
-`gcl.reward_every` environment steps one episode and its policy snapshot enter the background
-set, the reward takes one Adam step, every replay reward is re-evaluated and the V-tbc targets
-recomputed. With `reward.from` the replay rewards come from a frozen learned reward.
-Python runs only between chunks of iterations, to log and checkpoint.
+One iteration: act in E environments (automatic reset), store the time step, and once replay
+holds `start_size` steps run the policy updates (advancing the ReF-ER schedules) and accumulate
+metrics. Iterations run in blocks; between blocks come the amortised O(capacity) steps: fitting
+the state rescaling (once), refreshing the V-tbc targets, and with `gcl.enabled` (IMARL) learning
+the reward: once replay is ready the demonstration controller is fitted and the background set
+seeded from replay; every `gcl.reward_every` environment steps one episode and its policy
+snapshot enter the background set, the reward takes one Adam step, every replay reward is
+re-evaluated and the V-tbc targets recomputed. With `reward.from` the replay rewards come from a
+frozen learned reward. Python runs only between chunks of blocks, to log and checkpoint.
 
     python -m imarl_jax.train --config configs/swarm_rl.yaml [--set k=v ...] [--seeds S]
                               [--out runs/NAME] [--resume runs/NAME]
@@ -195,31 +195,55 @@ class Trainer:
         _, mean, std = self.network.apply(params, obs)
         return distributions.log_prob(self.policy.kind, action, mean, std, self.policy.low, self.policy.high)
 
-    # -- schedule: every seed runs in lockstep, so when to learn is a function of the iteration
-    # index alone. Keeping these predicates unbatched keeps `lax.cond` a real branch under the
-    # seed vmap (a batched predicate would turn it into a select that runs the O(capacity) branch
-    # of every cond on every iteration).
-    def first_ready_iteration(self) -> int:
-        return max(0, math.ceil(self.config.replay.start_size / self.config.train.num_envs) - 1)
+    # -- schedule. Every seed runs in lockstep, so when to learn is a function of the iteration
+    # index alone. A chunk is a scan over blocks of `block_length` iterations; inside a block each
+    # iteration only acts, stores and updates (O(minibatch)). The O(capacity) steps (fitting the
+    # rescaling, V-tbc refreshes, reward updates) run between blocks, under `lax.cond`s whose
+    # predicates come from the unbatched iteration index, so they stay real branches under the
+    # seed vmap. Keeping every cond out of the per-iteration body matters: a cond that carries the
+    # replay makes XLA copy replay fields through its untaken branch on every trip (measured on
+    # the CPU: 27 ms of a 29 ms iteration at 262,144 rows), and on a GPU each cond also waits for
+    # its predicate on the host.
+    @property
+    def refresh_iterations(self) -> int:
+        """Iterations between V-tbc refreshes: `replay.refresh_every` policy updates, in whole iterations."""
+        return max(1, self.config.replay.refresh_every // self.updates_per_iteration)
+
+    @property
+    def block_length(self) -> int:
+        """Iterations per block: every amortised event falls on a block boundary."""
+        b = self.refresh_iterations
+        if self.learns_reward:
+            b = math.gcd(b, self.config.gcl.reward_every // self.config.train.num_envs)
+        return b
+
+    def learning_starts(self) -> int:
+        """Iterations before the first policy update: replay holds `start_size` time steps,
+        rounded up to a block boundary (where the rescaling is fitted)."""
+        b = self.block_length
+        return math.ceil(math.ceil(self.config.replay.start_size / self.config.train.num_envs) / b) * b
+
+    def chunk_iterations(self) -> int:
+        """Iterations per logged chunk: `train.log_every` steps, rounded to whole blocks."""
+        b = self.block_length
+        return max(b, round(max(1, self.config.train.log_every // self.config.train.num_envs) / b) * b)
 
     def updates_before(self, step: jax.Array) -> jax.Array:
         """Policy updates done before iteration `step` (0-based)."""
-        return self.updates_per_iteration * jnp.maximum(0, step - self.first_ready_iteration())
+        return self.updates_per_iteration * jnp.maximum(0, step - self.learning_starts())
+
+    @staticmethod
+    def _crossed(end, length, every, origin=0):
+        """Whether a multiple of `every` (counted from `origin`) lies in (end - length, end]."""
+        return (end - origin) // every != (end - length - origin) // every
 
     # -- one iteration
-    def reward_due(self, step: jax.Array, every=None) -> jax.Array:
-        """A reward update at iteration `step` every `every` environment steps (default: the
-        config's, which is unbatched like the other schedule predicates; a sweep's traced
-        interval, a multiple of it, then masks the update per grid point)."""
+    def iteration(self, state: TrainState, hp: HParams, step: jax.Array, learning: bool = False) -> TrainState:
+        """Act in every environment (automatic reset), store the time step and, in a learning
+        block, run the policy updates. `step` is the iteration index (unbatched)."""
+        env = self.env
         e = self.config.train.num_envs
-        every = self.config.gcl.reward_every if every is None else every
-        return (step >= self.first_ready_iteration()) & ((step + 1) * e // every != step * e // every)
-
-    def iteration(self, state: TrainState, hp: HParams, step: jax.Array, demos: gcl.DemoData | None = None
-                  ) -> TrainState:
-        env, cfg = self.env, self.config
-        e = cfg.train.num_envs
-        key, k_act, k_env, k_reset, k_update, k_reward = jax.random.split(state.key, 6)
+        key, k_act, k_env, k_reset, k_update = jax.random.split(state.key, 5)
         scaled = state.scaler.apply(state.obs)
         value, mean, std = self.network.apply(state.policy_params, scaled)
         action = distributions.sample(self.policy.kind, k_act, mean, std, self.policy.low, self.policy.high)
@@ -232,7 +256,7 @@ class Trainer:
         final_value = self.network.apply(state.policy_params, next_scaled)[0]  # V of the real final state
         stored_reward = self._replay_reward(state, scaled, action, reward)
         mem = replay.insert(state.replay, scaled, action, mean, std, stored_reward, value, terminated, truncated,
-                            next_scaled, final_value)
+                            next_scaled, final_value, row=step % state.replay.rows)  # == cursor, unbatched
         tracker, metrics = self._track(state.episodes, state.metrics, reward, info, done, state.env_steps + e)
 
         # Automatic reset: the stored transition above already holds the real final state.
@@ -242,21 +266,43 @@ class Trainer:
         obs = pick(reset_obs, next_obs)
         state = state.replace(replay=mem, env_state=env_state, obs=obs, episodes=tracker, metrics=metrics,
                               key=key, env_steps=state.env_steps + e)
-        first = self.first_ready_iteration()
-        state = jax.lax.cond(step == first, self._fit_scaler, lambda s, h: s, state, hp)
+        return self._learn(state, hp, k_update) if learning else state
+
+    def _block(self, state: TrainState, hp: HParams, start: jax.Array, length: int, learning: bool) -> TrainState:
+        def body(s, i):
+            return self.iteration(s, hp, start + i, learning), None
+        return jax.lax.scan(body, state, jnp.arange(length, dtype=jnp.int32))[0]
+
+    def _block_end(self, state: TrainState, hp: HParams, end: jax.Array, length: int, demos) -> TrainState:
+        """The amortised events due at the end of the block of `length` iterations before `end`."""
+        starts = self.learning_starts()
+        learned = end - length >= starts  # the block ran policy updates
+        step = end - 1                    # the iteration of the newest replay row
+        first = (end >= starts) & ~learned  # replay reached start_size during this block
+        state = jax.lax.cond(first, lambda s: self._start(s, hp, step, demos), lambda s: s, state)
         if self.learns_reward:
-            state = jax.lax.cond(step == first, lambda s: self._start_gcl(s, hp, step, demos), lambda s: s, state)
+            e = self.config.train.num_envs
+            key, k_reward = jax.random.split(state.key)
+            state = state.replace(key=key)
+
             def reward_branch(s):
                 new = self._reward_update(s, hp, k_reward, step, demos)
-                mine = self.reward_due(step, hp.gcl.reward_every)
+                mine = self._crossed(end * e, length * e, hp.gcl.reward_every)  # a sweep point's own interval
                 # Only leaves the update changed are selected (replay observations are not).
                 return jax.tree_util.tree_map(lambda a, b: b if a is b else jnp.where(mine, a, b), new, s)
-            state = jax.lax.cond(self.reward_due(step), reward_branch, lambda s: s, state)
-        before = self.updates_before(step)
-        every = cfg.replay.refresh_every
-        refresh_due = (before + self.updates_per_iteration) // every != before // every
-        return jax.lax.cond(step >= first, lambda s, h, k: self._learn(s, h, k, refresh_due),
-                            lambda s, h, k: s, state, hp, k_update)
+            due = learned & self._crossed(end * e, length * e, self.config.gcl.reward_every)
+            state = jax.lax.cond(due, reward_branch, lambda s: s, state)
+        due = learned & self._crossed(end, length, self.refresh_iterations, starts)
+        return jax.lax.cond(due, lambda s: self._refresh(s, hp), lambda s: s, state)
+
+    def _start(self, state: TrainState, hp: HParams, step, demos) -> TrainState:
+        """Once, when replay first holds `start_size` steps: fit the rescaling (and start GCL)."""
+        state = self._fit_scaler(state, hp)
+        return self._start_gcl(state, hp, step, demos) if self.learns_reward else state
+
+    def _refresh(self, state: TrainState, hp: HParams) -> TrainState:
+        mem = replay.refresh_final_values(state.replay, self._value_fn(state.policy_params))
+        return state.replace(replay=replay.refresh_vtbc(mem, hp.vracer.gamma))
 
     def _track(self, tracker: EpisodeTracker, metrics: MetricSums, reward, info, done, env_steps):
         returns = tracker.returns + jnp.mean(reward, axis=-1)
@@ -349,7 +395,7 @@ class Trainer:
                             reward_updates=m.reward_updates + 1)
         return self._refresh_rewards(state.replace(gcl=g, metrics=metrics), hp)
 
-    def _learn(self, state: TrainState, hp: HParams, key: jax.Array, refresh_due: jax.Array) -> TrainState:
+    def _learn(self, state: TrainState, hp: HParams, key: jax.Array) -> TrainState:
         cfg = self.config
         hp = hp.vracer
 
@@ -361,22 +407,17 @@ class Trainer:
             return params, opt, mem, refer, loss + stats["loss"]
 
         carry = (state.policy_params, state.policy_opt, state.replay, state.refer, jnp.float32(0))
-        params, opt, mem, refer, loss = jax.lax.fori_loop(0, self.updates_per_iteration, one_update, carry)
-
-        def refresh(m):
-            m = replay.refresh_final_values(m, self._value_fn(params))
-            return replay.refresh_vtbc(m, hp.gamma)
-
-        mem = jax.lax.cond(refresh_due, refresh, lambda m: m, mem)
-        metrics = state.metrics.replace(loss=state.metrics.loss + loss,
-                                        updates=state.metrics.updates + self.updates_per_iteration)
+        # Unrolled when short: a loop on a GPU waits for its predicate on the host every trip.
+        n = self.updates_per_iteration
+        params, opt, mem, refer, loss = jax.lax.fori_loop(0, n, one_update, carry, unroll=n <= 8)
+        metrics = state.metrics.replace(loss=state.metrics.loss + loss, updates=state.metrics.updates + n)
         return state.replace(policy_params=params, policy_opt=opt, replay=mem, refer=refer, metrics=metrics)
 
     # -- chunks
     def advance(self, states: TrainState, hp: HParams, step: jax.Array, num_iterations: int,
                 demos: gcl.DemoData | None = None):
-        """Run `num_iterations` iterations of seed-batched `states` (leading seed axis) in one
-        lax.scan, starting at iteration index `step`; return the states (metric sums reset) and
+        """Run `num_iterations` iterations of seed-batched `states` (leading seed axis) as a scan
+        over blocks, starting at iteration index `step` (a block boundary); return the states (metric sums reset) and
         the per-seed summary of the metrics accumulated during the chunk. `hp` is shared by all
         seeds, or batched like the states (a hyper-parameter grid: `batch_hparams`). `demos`
         (shared by all seeds) is required when the reward is learned."""
@@ -385,12 +426,24 @@ class Trainer:
         if self.learns_reward and demos is None:
             raise ValueError("a GCL trainer needs the demonstrations: advance(..., demos=trainer.demo_data())")
 
-        def body(carry, _):
-            states, i = carry
-            states = jax.vmap(lambda s, h: self.iteration(s, h, i, demos), in_axes=(0, hp_axis))(states, hp)
-            return (states, i + 1), None
+        per_seed = lambda f: jax.vmap(f, in_axes=(0, hp_axis))  # noqa: E731
+        starts = self.learning_starts()
 
-        (states, _), _ = jax.lax.scan(body, (states, jnp.asarray(step, jnp.int32)), None, length=num_iterations)
+        def block(states, start, length):
+            run = lambda learning: per_seed(lambda s, h: self._block(s, h, start, length, learning))  # noqa: E731
+            states = jax.lax.cond(start >= starts, run(True), run(False), states, hp)
+            return per_seed(lambda s, h: self._block_end(s, h, start + length, length, demos))(states, hp)
+
+        b = self.block_length
+        blocks, tail = divmod(num_iterations, b)
+        step = jnp.asarray(step, jnp.int32)
+        if blocks:
+            def body(carry, _):
+                states, start = carry
+                return (block(states, start, b), start + b), None
+            states = jax.lax.scan(body, (states, step), None, length=blocks)[0][0]
+        if tail:  # only the last chunk of a run that is not a whole number of blocks
+            states = block(states, step + blocks * b, tail)
         summary = jax.vmap(self.summarise)(states)
         return states.replace(metrics=jax.vmap(lambda _: self._zero_metrics())(states.env_steps)), summary
 
@@ -603,7 +656,7 @@ def run(config: Config, out_dir: str, num_seeds: int = 1, resume: bool = False, 
     labels = [{"point": i // len(base_seeds), "grid": points[i // len(base_seeds)]} if points != [{}] else {}
               for i in range(len(element_seeds))]
     total_iterations = math.ceil(tc.total_steps / e)
-    chunk = max(1, tc.log_every // e)
+    chunk = trainer.chunk_iterations()
     done_iterations = int(np.asarray(state.env_steps)[0]) // e
     logger = metrics_lib.MetricsLogger(out_dir, seeds, tensorboard=tc.tensorboard, info_keys=trainer.info_keys,
                                        labels=labels)

@@ -36,7 +36,7 @@ def test_irl_run_logs_reward_metrics_and_exports(irl_run):
     for r in last:
         for key in ("demo_return", "background_return", "log_z", "ess", "reward_updates", "episode_return"):
             assert r[key] is not None and np.isfinite(r[key]), key
-        assert r["reward_updates"] == 101  # every iteration from the first ready one (19) to 119
+        assert r["reward_updates"] == 100  # after every learning iteration, 20 (learning_starts) to 119
         assert 1.0 <= r["ess"] <= 8.0
     export = checkpoint.load_export(run_dir)
     assert export["meta"]["seeds"] == [0, 1]
