@@ -118,16 +118,17 @@ def insert(mem: ReplayMemory, obs, action, mu_mean, mu_std, reward, value, termi
     final_obs_all = mem.final_obs.at[slot, env_index].set(keep(final_obs, mem.final_obs[slot, env_index]))
     final_value_all = mem.final_value.at[slot, env_index].set(keep(final_value, mem.final_value[slot, env_index]))
     finals = mem.final_obs.shape[0]
+    put = lambda array, new: jax.lax.dynamic_update_index_in_dim(array, new.astype(array.dtype), row, 0)  # noqa: E731
     return mem.replace(
-        obs=mem.obs.at[row].set(obs), action=mem.action.at[row].set(action),
-        mu_mean=mem.mu_mean.at[row].set(mu_mean), mu_std=mem.mu_std.at[row].set(mu_std),
-        pi_mean=mem.pi_mean.at[row].set(mu_mean), pi_std=mem.pi_std.at[row].set(mu_std),
-        reward=mem.reward.at[row].set(reward), value=mem.value.at[row].set(value),
-        vtbc=mem.vtbc.at[row].set(value), rho=mem.rho.at[row].set(jnp.ones_like(value)),
-        far=mem.far.at[row].set(jnp.zeros_like(value, bool)),
-        terminated=mem.terminated.at[row].set(terminated), truncated=mem.truncated.at[row].set(truncated),
-        final_slot=mem.final_slot.at[row].set(slot),
-        episode_step=mem.episode_step.at[row].set(mem.next_episode_step),
+        obs=put(mem.obs, obs), action=put(mem.action, action),
+        mu_mean=put(mem.mu_mean, mu_mean), mu_std=put(mem.mu_std, mu_std),
+        pi_mean=put(mem.pi_mean, mu_mean), pi_std=put(mem.pi_std, mu_std),
+        reward=put(mem.reward, reward), value=put(mem.value, value),
+        vtbc=put(mem.vtbc, value), rho=put(mem.rho, jnp.ones_like(value)),
+        far=put(mem.far, jnp.zeros_like(value, bool)),
+        terminated=put(mem.terminated, terminated), truncated=put(mem.truncated, truncated),
+        final_slot=put(mem.final_slot, slot),
+        episode_step=put(mem.episode_step, mem.next_episode_step),
         next_episode_step=jnp.where(terminated | truncated, 0, mem.next_episode_step + 1),
         final_obs=final_obs_all, final_value=final_value_all,
         final_cursor=jnp.where(truncated, (slot + 1) % finals, slot),

@@ -266,7 +266,12 @@ class Trainer:
         obs = pick(reset_obs, next_obs)
         state = state.replace(replay=mem, env_state=env_state, obs=obs, episodes=tracker, metrics=metrics,
                               key=key, env_steps=state.env_steps + e)
-        return self._learn(state, hp, k_update) if learning else state
+        if not learning:
+            return state
+        # The barrier keeps XLA from fusing the insert into the minibatch gathers: fused, the
+        # gather recomputes the insert from the old buffer, which must then be copied whole
+        # before the in-place insert (O(capacity) per iteration: 40 of 45 ms on the CPU).
+        return self._learn(state.replace(replay=jax.lax.optimization_barrier(state.replay)), hp, k_update)
 
     def _block(self, state: TrainState, hp: HParams, start: jax.Array, length: int, learning: bool) -> TrainState:
         def body(s, i):

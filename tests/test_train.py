@@ -91,6 +91,24 @@ def test_training_updates_and_counts(trainer):
     assert m["episodes"][0] == 6 and np.isfinite(m["episode_return"][0]) and 0 <= m["rotation"][0] <= 1
 
 
+def test_iteration_body_has_no_branches_and_rows_follow_the_iteration_index(trainer):
+    """A lax.cond that carries the replay copies replay fields through its untaken branch on
+    every trip (O(capacity) per iteration), so the per-iteration body must have none; the
+    amortised steps run between blocks. The insert row is the unbatched iteration index, which
+    must equal the replay's own cursor."""
+    hp = trainer.hparams()
+    state = jax.tree_util.tree_map(lambda x: x[0], train.init_states(trainer, [0]))
+    for learning in (False, True):
+        text = str(jax.make_jaxpr(lambda s: trainer.iteration(s, hp, jnp.int32(0), learning))(state))
+        assert "cond[" not in text and "while[" not in text, learning
+    rows = state.replay.rows
+    n = trainer.learning_starts() + rows  # past a wrap-around
+    n -= n % trainer.block_length
+    states, _ = train.make_advance(trainer, n)(train.init_states(trainer, [0]), hp, jnp.int32(0))
+    assert int(states.replay.cursor[0]) == n % rows
+    assert int(states.refer.num_updates[0]) == int(trainer.updates_before(jnp.int32(n)))
+
+
 def test_training_episodes_start_from_fresh_states(trainer):
     # SPEC 9: the reference cycled over only 3 initial-position seeds.
     hp = trainer.hparams()
