@@ -268,10 +268,14 @@ class Trainer:
                               key=key, env_steps=state.env_steps + e)
         if not learning:
             return state
-        # The barrier keeps XLA from fusing the insert into the minibatch gathers: fused, the
-        # gather recomputes the insert from the old buffer, which must then be copied whole
-        # before the in-place insert (O(capacity) per iteration: 40 of 45 ms on the CPU).
-        return self._learn(state.replace(replay=jax.lax.optimization_barrier(state.replay)), hp, k_update)
+        # The updates run inside a cond whose two branches are the same: the branch is a separate
+        # computation, which keeps XLA from fusing the insert above into the minibatch gathers.
+        # Fused, a gather recomputes the insert from the old buffer, so XLA copies whole replay
+        # fields every iteration (CPU, 262,144 rows: 41 ms per iteration, 22 ms with the
+        # boundary; optimization_barrier did not stop the fusion). Both branches update in place,
+        # so the cond itself copies nothing.
+        learn = lambda s: self._learn(s, hp, k_update)  # noqa: E731
+        return jax.lax.cond(step >= 0, learn, learn, state)
 
     def _block(self, state: TrainState, hp: HParams, start: jax.Array, length: int, learning: bool) -> TrainState:
         def body(s, i):
