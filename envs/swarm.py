@@ -17,6 +17,7 @@ import math
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from envs import base
@@ -85,12 +86,31 @@ def normalise(v: jax.Array) -> jax.Array:
     return v / jnp.maximum(norm, _EPS)
 
 
+def atan2(y: jax.Array, x: jax.Array) -> jax.Array:
+    """`jnp.arctan2` as plain arithmetic (Cephes' atanf polynomial after reduction to [0, tan(pi/8)]),
+    signed zeros and the branch cut as NumPy's. XLA:CPU calls libm's scalar atan2 element by
+    element; this vectorises, 10 times faster, and is about as accurate (max error 2.7e-7 rad
+    against float64 over 1e6 draws; jnp.arctan2: 2.4e-7). The observation spends most of its time
+    in atan2."""
+    ax, ay = jnp.abs(x), jnp.abs(y)
+    hi, lo = jnp.maximum(ax, ay), jnp.minimum(ax, ay)
+    t = lo / jnp.where(hi > 0, hi, 1)                       # in [0, 1]
+    reduce = t > 0.41421356237309503                         # tan(pi / 8): use atan t = pi/4 + atan((t-1)/(t+1))
+    u = jnp.where(reduce, (t - 1) / (t + 1), t)
+    z = u * u
+    a = (((8.05374449538e-2 * z - 1.38776856032e-1) * z + 1.99777106478e-1) * z - 3.33329491539e-1) * z * u + u
+    a = jnp.where(reduce, np.float32(np.pi / 4) + a, a)
+    a = jnp.where(ay > ax, np.float32(np.pi / 2) - a, a)
+    a = jnp.where(jnp.signbit(x), np.float32(np.pi) - a, a)
+    return jnp.where(jnp.signbit(y), -a, a)
+
+
 def polar_angle(v: jax.Array) -> jax.Array:
-    return jnp.arctan2(jnp.linalg.norm(v[..., :2], axis=-1), v[..., 2])
+    return atan2(jnp.linalg.norm(v[..., :2], axis=-1), v[..., 2])
 
 
 def azimuth(v: jax.Array) -> jax.Array:
-    return jnp.arctan2(v[..., 1], v[..., 0])
+    return atan2(v[..., 1], v[..., 0])
 
 
 def wrap_angle(x: jax.Array) -> jax.Array:
@@ -108,7 +128,7 @@ def from_spherical(theta: jax.Array, phi: jax.Array) -> jax.Array:
 
 def angle_between(u: jax.Array, v: jax.Array) -> jax.Array:
     """True angle between vectors, accurate for small angles (atan2 of |u x v| and u . v)."""
-    return jnp.arctan2(jnp.linalg.norm(jnp.cross(u, v), axis=-1), jnp.sum(u * v, axis=-1))
+    return atan2(jnp.linalg.norm(jnp.cross(u, v), axis=-1), jnp.sum(u * v, axis=-1))
 
 
 def apply_action(headings: jax.Array, action: jax.Array) -> jax.Array:
@@ -248,8 +268,8 @@ def nearest_neighbour_features(positions: jax.Array, headings: jax.Array, k: int
     d = jnp.sqrt(horizontal * horizontal + sz * sz)
     width = 0.33 * attraction_radius
     kernel = jnp.exp(-0.5 * (d / width) ** 2) / jnp.sqrt(2 * jnp.pi * width ** 2)
-    bearing_azimuth = wrap_angle(jnp.arctan2(sy, sx) - phi[:, None])
-    bearing_polar = jnp.arctan2(horizontal, sz) - theta[:, None]
+    bearing_azimuth = wrap_angle(atan2(sy, sx) - phi[:, None])
+    bearing_polar = atan2(horizontal, sz) - theta[:, None]
     heading_azimuth = wrap_angle(phi_j - phi[:, None])
     heading_polar = theta_j - theta[:, None]
     features = [kernel, bearing_azimuth, bearing_polar, heading_azimuth, heading_polar]

@@ -212,6 +212,18 @@ def reference_observation(positions, headings, k, r_a):
     return out
 
 
+def test_fast_atan2_against_float64_with_signed_zeros_and_branch_cut():
+    rng = np.random.default_rng(3)
+    y = (rng.normal(size=20000) * rng.choice([1e-4, 1.0, 1e4], 20000)).astype(np.float32)
+    x = rng.normal(size=20000).astype(np.float32)
+    edge_y = np.asarray([0.0, -0.0, 0.0, -0.0, 1.0, -1.0, 0.0, 1.0, 1e-30, -1e-30], np.float32)
+    edge_x = np.asarray([1.0, 1.0, -1.0, -1.0, 0.0, 0.0, 0.0, 1.0, -1.0, -1.0], np.float32)
+    y, x = np.concatenate([y, edge_y]), np.concatenate([x, edge_x])
+    ref = np.arctan2(y.astype(np.float64), x.astype(np.float64))
+    got = np.asarray(jax.jit(swarm.atan2)(jnp.asarray(y), jnp.asarray(x)))
+    np.testing.assert_allclose(got, ref, rtol=0, atol=5e-7)
+
+
 def test_observation_features_on_a_hand_built_geometry():
     env = envs.make("swarm", num_fish=3, num_neighbours=2)
     # Fish 0 at the origin heading +x; fish 1 at (1, 1, 0) heading +y; fish 2 at (0, 0, 3) heading +z.
