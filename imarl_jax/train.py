@@ -268,14 +268,13 @@ class Trainer:
                               key=key, env_steps=state.env_steps + e)
         if not learning:
             return state
-        # The updates run inside a cond whose two branches are the same: the branch is a separate
-        # computation, which keeps XLA from fusing the insert above into the minibatch gathers.
-        # Fused, a gather recomputes the insert from the old buffer, so XLA copies whole replay
-        # fields every iteration (CPU, 262,144 rows: 41 ms per iteration, 22 ms with the
-        # boundary; optimization_barrier did not stop the fusion). Both branches update in place,
-        # so the cond itself copies nothing.
-        learn = lambda s: self._learn(s, hp, k_update)  # noqa: E731
-        return jax.lax.cond(step >= 0, learn, learn, state)
+        # The updates run inside a cond: its branch is a separate computation, which keeps XLA
+        # from fusing the insert above into the minibatch gathers. Fused, a gather recomputes the
+        # insert from the old buffer, so XLA copies whole replay fields every iteration (CPU,
+        # 262,144 rows: 41 ms per iteration, 16-22 ms with the boundary; optimization_barrier did
+        # not stop the fusion). The predicate is always true: the identity side, whose copies
+        # are the problem described above, never runs.
+        return jax.lax.cond(step >= 0, lambda s: self._learn(s, hp, k_update), lambda s: s, state)
 
     def _block(self, state: TrainState, hp: HParams, start: jax.Array, length: int, learning: bool) -> TrainState:
         def body(s, i):

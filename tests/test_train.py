@@ -92,17 +92,16 @@ def test_training_updates_and_counts(trainer):
 
 
 def test_iteration_body_has_no_branches_and_rows_follow_the_iteration_index(trainer):
-    """A lax.cond with an identity branch that carries the replay copies replay fields through
-    it on every trip (O(capacity) per iteration), so the per-iteration body has none; the
-    amortised steps run between blocks. The insert row is the unbatched iteration index, which
+    """A lax.cond whose identity branch runs and carries the replay copies replay fields through
+    it on every trip (O(capacity) per iteration), so the per-iteration body has none that runs;
+    the amortised steps run between blocks. The insert row is the unbatched iteration index, which
     must equal the replay's own cursor."""
     hp = trainer.hparams()
     state = jax.tree_util.tree_map(lambda x: x[0], train.init_states(trainer, [0]))
     for learning in (False, True):
         text = str(jax.make_jaxpr(lambda s: trainer.iteration(s, hp, jnp.int32(0), learning))(state))
         assert "while[" not in text, learning
-        # Only the fusion boundary around the updates (two identical branches), never a branch
-        # with an identity side.
+        # Only the fusion boundary around the updates, whose identity side never runs.
         assert text.count("cond[") == (1 if learning else 0), learning
     rows = state.replay.rows
     n = trainer.learning_starts() + rows  # past a wrap-around
