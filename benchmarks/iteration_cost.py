@@ -1,7 +1,8 @@
 """Milliseconds per training iteration while replay fills and while learning, one JSON line each.
 
     python benchmarks/iteration_cost.py [--config configs/swarm_rl.yaml] [--seeds 2]
-                                        [--iterations 1000] [--set replay.capacity=32768 ...]
+                                        [--iterations 1000] [--phases fill learn]
+                                        [--set replay.capacity=32768 ...]
 
 The figure that exposes O(capacity) work per iteration: run it at two capacities; an iteration
 whose cost grows with `replay.capacity` copies replay (docs/RESULTS.md, session 3). The learning
@@ -36,9 +37,10 @@ def main(argv=None) -> None:
     parser.add_argument("--config", default="configs/swarm_rl.yaml")
     parser.add_argument("--seeds", type=int, default=2)
     parser.add_argument("--iterations", type=int, default=1000)
+    parser.add_argument("--phases", nargs="+", choices=("fill", "learn"), default=["fill", "learn"])
     parser.add_argument("--set", action="append", default=[])
     args = parser.parse_args(argv)
-    for phase in ("fill", "learn"):
+    for phase in args.phases:
         extra = ["replay.start_size=1000"] if phase == "learn" else []
         config = cfg.load_config(args.config, extra + args.set)
         train.ensure_demos(config)
@@ -60,7 +62,8 @@ def main(argv=None) -> None:
                           "seeds": args.seeds, "capacity": config.replay.capacity, "iterations": n,
                           "ms_per_iteration": 1e3 * wall / n, "compile_and_first_call_s": compile_s,
                           "backend": jax.default_backend(),
-                          "device": getattr(jax.devices()[0], "device_kind", "cpu"), "jax": jax.__version__}),
+                          "device": getattr(jax.devices()[0], "device_kind", "cpu"), "jax": jax.__version__,
+                          "xla_flags": os.environ.get("XLA_FLAGS", "")}),
               flush=True)
 
 

@@ -79,6 +79,6 @@ def params_dict(env: Environment) -> dict[str, Any]:
 
 
 def _load_builtin() -> None:
-    # Imported lazily so that `import envs` stays cheap and MuJoCo stays optional.
-    if "swarm" not in _REGISTRY:
-        from envs import swarm  # noqa: F401
+    # Imported lazily so that `import envs` stays cheap; MuJoCo itself is only imported when a
+    # MuJoCo task is built, so it stays optional.
+    from envs import mjx_locomotion, swarm  # noqa: F401  (each registers itself on first import)

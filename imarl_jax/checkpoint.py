@@ -44,12 +44,18 @@ def latest_step(run_dir: str) -> int | None:
     return found[-1] if found else None
 
 
+def _storable(tree):
+    """Orbax refuses zero-size arrays (MJX data has several, e.g. `act` of a model without
+    activations); they hold no data, so a one-element stand-in is stored in their place."""
+    return jax.tree_util.tree_map(lambda x: np.zeros((1,), x.dtype) if x.size == 0 else x, tree)
+
+
 def save(run_dir: str, state, step: int, keep: int = 3) -> str:
     path = os.path.join(_dir(run_dir), str(step))
     if os.path.exists(path):
         shutil.rmtree(path)
     checkpointer = ocp.StandardCheckpointer()
-    checkpointer.save(path, state)
+    checkpointer.save(path, _storable(state))
     checkpointer.wait_until_finished()
     for old in steps(run_dir)[:-keep]:
         shutil.rmtree(os.path.join(_dir(run_dir), str(old)), ignore_errors=True)
@@ -60,7 +66,8 @@ def _abstract(tree):
     """Shapes and dtypes of `tree` placed on this process's default device (a GPU run restores
     on a CPU)."""
     sharding = jax.sharding.SingleDeviceSharding(jax.devices()[0])
-    return jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), tree)
+    shape = lambda x: (1,) if x.size == 0 else x.shape  # noqa: E731 (see _storable)
+    return jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(shape(x), x.dtype, sharding=sharding), tree)
 
 
 def restore(run_dir: str, step: int | None = None, trainer=None):
@@ -78,6 +85,7 @@ def restore(run_dir: str, step: int | None = None, trainer=None):
     keys = np.stack([np.asarray(jax.random.PRNGKey(s)) for s in seeds])
     shapes = jax.eval_shape(jax.vmap(trainer.init), keys)
     state = ocp.StandardCheckpointer().restore(os.path.join(_dir(run_dir), str(step)), _abstract(shapes))
+    state = jax.tree_util.tree_map(lambda x, s: jax.numpy.zeros(s.shape, s.dtype) if s.size == 0 else x, state, shapes)
     return config, state, seeds
 
 

@@ -1,0 +1,83 @@
+"""MJX Swimmer, Hopper and Walker2d against Gymnasium-v4's own CPU environments."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+pytest.importorskip("mujoco.mjx")
+pytest.importorskip("gymnasium")
+
+import envs  # noqa: E402
+from imarl_jax import referee  # noqa: E402
+
+# Tolerances. MJX runs in float32 against Gymnasium's float64 MuJoCo, so the two trajectories
+# start 1e-7 apart and the dynamics amplify it: measured worst errors over these 120 steps were
+# 2e-6 (swimmer), 3e-5 (hopper) and 6e-5 (walker2d) in observation (relative to 1 + max |obs|)
+# and up to 6e-5 in reward. 1e-3 leaves room for other CPUs' rounding while any wrong rule
+# (frame skip, dt, a reward weight, the velocity clip, excluded coordinates) is off by far more:
+# the x velocity alone is O(1) per step.
+OBS_TOLERANCE = 1e-3
+REWARD_TOLERANCE = 1e-3
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task", ["swimmer", "hopper", "walker2d"])
+def test_parity_with_gymnasium_v4_for_120_steps(task):
+    """Same qpos and qvel, same actions (in the full action box, so hopper and walker fall within
+    the horizon and the termination rule is compared on both sides of it)."""
+    result = referee.parity(envs.make(task), steps=120, seed=0, action_scale=1.0)
+    assert result["obs"] < OBS_TOLERANCE, result
+    assert result["reward"] < REWARD_TOLERANCE, result
+    assert result["termination_mismatches"] == 0, result
+    if task != "swimmer":  # the swimmer never terminates in v4
+        assert result["first_termination"] is not None and result["first_termination"] < 100, result
+
+
+def test_interface_sizes_and_bounds_match_the_v4_spaces():
+    gymnasium = pytest.importorskip("gymnasium")
+    del gymnasium
+    for task, (obs_dim, act_dim) in {"swimmer": (8, 2), "hopper": (11, 3), "walker2d": (17, 6)}.items():
+        env = envs.make(task)
+        reference = referee.make_gymnasium(referee.GYMNASIUM_IDS[task])
+        assert (env.obs_dim, env.act_dim, env.num_agents) == (obs_dim, act_dim, 1)
+        assert reference.observation_space.shape == (obs_dim,) and reference.action_space.shape == (act_dim,)
+        assert env.action_low == float(reference.action_space.low.min())
+        assert env.action_high == float(reference.action_space.high.max())
+        assert env.episode_length == reference.spec.max_episode_steps == 1000
+        assert env.dt == pytest.approx(reference.unwrapped.dt)
+
+
+def test_solver_settings_are_options_and_validated():
+    env = envs.make("hopper", solver_iterations=4, ls_iterations=2)
+    assert (env.models[0].opt.iterations, env.models[0].opt.ls_iterations) == (4, 2)
+    assert envs.make("hopper").models[0].opt.iterations == 100  # Gymnasium's XML
+    with pytest.raises(envs.ConfigError, match="env.solver_iterations"):
+        envs.make("hopper", solver_iterations=0)
+    with pytest.raises(envs.ConfigError, match="env.solver_iterations"):
+        envs.make("hopper", solver_iterations="many")
+
+
+@pytest.mark.slow
+def test_reset_noise_truncation_and_the_unhealthy_rule():
+    env = envs.make("hopper", episode_length=3)
+    state, obs = jax.jit(env.reset)(jax.random.PRNGKey(0))
+    qpos0 = env.models[0].qpos0
+    assert obs.shape == (1, 11) and state.data.qpos.shape == (6,)
+    noise = np.asarray(state.data.qpos) - qpos0
+    assert 0 < np.abs(noise).max() <= env.reset_noise_scale
+    step = jax.jit(env.step)
+    flags = []
+    for _ in range(3):
+        state, obs, reward, terminated, truncated, info = step(state, jnp.zeros((1, 3)))
+        flags.append((bool(terminated[0]), bool(truncated[0])))
+        assert reward.shape == (1,) and np.isfinite(float(reward[0]))
+    assert flags == [(False, False), (False, False), (False, True)]
+    # Unhealthy: torso below 0.7 or tilted past 0.2 rad; any state entry beyond +-100.
+    qpos, zero = jnp.asarray(qpos0, jnp.float32), jnp.zeros(6)
+    healthy = jax.jit(jax.vmap(env.is_healthy))
+    cases = [(qpos, zero), (qpos.at[1].set(0.69), zero), (qpos.at[2].set(0.21), zero), (qpos, zero.at[3].set(101.0))]
+    assert healthy(*map(jnp.stack, zip(*cases))).tolist() == [True, False, False, False]
+    # The velocity entries of the observation are clipped to +-10, as in v4.
+    _, obs = jax.jit(env.state_from)(qpos, zero.at[3].set(50.0))
+    assert float(obs[0, 5 + 3]) == 10.0
