@@ -22,8 +22,10 @@ grows with them; docs/RESULTS.md records what fewer iterations cost in parity wi
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
+import io
 import math
 import os
 
@@ -84,12 +86,20 @@ def gymnasium_asset(xml: str) -> str:
     return os.path.join(os.path.dirname(gymnasium.__file__), "envs", "mujoco", "assets", xml)
 
 
+def _mjx():
+    """`mujoco.mjx`, imported without the lines it prints to stdout when the optional Warp
+    backend is missing (they would break the JSON lines of the benchmarks)."""
+    with contextlib.redirect_stdout(io.StringIO()):
+        from mujoco import mjx
+    return mjx
+
+
 @functools.lru_cache(maxsize=None)
 def _load(xml: str, solver_iterations: int, ls_iterations: int):
     """(CPU MjModel, MJX model) with the given solver settings; cached per setting."""
     import mujoco
-    from mujoco import mjx
 
+    mjx = _mjx()
     model = mujoco.MjModel.from_xml_path(gymnasium_asset(xml))
     model.opt.iterations = solver_iterations
     model.opt.ls_iterations = ls_iterations
@@ -149,9 +159,7 @@ class LocomotionEnv:
     # -- dynamics
     def reset(self, key: jax.Array) -> tuple[LocomotionState, jax.Array]:
         """qpos0 and zero velocity plus uniform noise, as `reset_model` of the v4 tasks."""
-        from mujoco import mjx
-
-        model, mx = self.models
+        model = self.models[0]
         k_pos, k_vel = jax.random.split(key)
         s = self.reset_noise_scale
         qpos = jnp.asarray(model.qpos0, jnp.float32) + jax.random.uniform(k_pos, (model.nq,), minval=-s, maxval=s)
@@ -160,8 +168,7 @@ class LocomotionEnv:
 
     def state_from(self, qpos: jax.Array, qvel: jax.Array) -> tuple[LocomotionState, jax.Array]:
         """The state with these joint positions and velocities (Gymnasium's `set_state`)."""
-        from mujoco import mjx
-
+        mjx = _mjx()
         mx = self.models[1]
         data = mjx.make_data(mx).replace(qpos=qpos, qvel=qvel)
         state = LocomotionState(data=mjx.forward(mx, data), t=jnp.int32(0))
@@ -171,8 +178,7 @@ class LocomotionEnv:
         """`frame_skip` MuJoCo steps with ctrl = action[0]; MuJoCo clamps ctrl to its range, the
         control cost uses the action as given (both as in Gymnasium)."""
         del key  # the physics is deterministic
-        from mujoco import mjx
-
+        mjx = _mjx()
         task, mx = self.task, self.models[1]
         action = action[0]
         data = state.data.replace(ctrl=action)

@@ -84,9 +84,13 @@ def restore(run_dir: str, step: int | None = None, trainer=None):
     trainer = trainer or train.make_train(config)
     keys = np.stack([np.asarray(jax.random.PRNGKey(s)) for s in seeds])
     shapes = jax.eval_shape(jax.vmap(trainer.init), keys)
-    state = ocp.StandardCheckpointer().restore(os.path.join(_dir(run_dir), str(step)), _abstract(shapes))
-    state = jax.tree_util.tree_map(lambda x, s: jax.numpy.zeros(s.shape, s.dtype) if s.size == 0 else x, state, shapes)
-    return config, state, seeds
+    return config, restore_tree(os.path.join(_dir(run_dir), str(step)), shapes), seeds
+
+
+def restore_tree(path: str, shapes):
+    """A tree saved by `save` at `path`, given its shapes (zero-size leaves come back as zeros)."""
+    tree = ocp.StandardCheckpointer().restore(path, _abstract(shapes))
+    return jax.tree_util.tree_map(lambda x, s: jax.numpy.zeros(s.shape, s.dtype) if s.size == 0 else x, tree, shapes)
 
 
 # ----------------------------------------------------------------------------- light export

@@ -1,10 +1,13 @@
 """Roll out a trained policy's mean action and summarise the environment return.
 
     python -m imarl_jax.evaluate --run runs/NAME [--seed i | --all-seeds] [--episodes K]
+                                 [--gymnasium Hopper-v4]
 
 Prints one JSON object (one per seed with --all-seeds): mean and spread of the environment return
 over K episodes and, on the swarm, the time-averaged rotation and polarization of each episode.
 Reads the run's light export (`export.npz`), so a run trained on a GPU is evaluated anywhere.
+With `--gymnasium ID` the episodes run in Gymnasium's own CPU environment instead of MJX (the
+referee: what was learned in MJX must hold in the standard simulator).
 """
 
 from __future__ import annotations
@@ -92,19 +95,47 @@ def evaluate_run(run_dir: str, seed_index: int = 0, episodes: int = 10, key: int
     return out
 
 
+def evaluate_in_gymnasium(run_dir: str, gym_id: str, seed_index: int = 0, episodes: int = 10, key: int = 12345) -> dict:
+    from envs.schema import ConfigError
+    from imarl_jax import referee
+
+    trainer, params, scaler, seeds, export = load_policy(run_dir, seed_index)
+    expected = referee.GYMNASIUM_IDS.get(trainer.env.name)
+    if expected != gym_id:
+        raise ConfigError(f"--gymnasium: {gym_id} does not match the run's environment {trainer.env.name!r}"
+                          + (f" (use {expected})" if expected else " (not a MuJoCo task)"))
+
+    @jax.jit
+    def act(obs):
+        _, mean, _ = trainer.network.apply(params, scaler.apply(obs[None].astype(jnp.float32)))
+        return distributions.mode(trainer.policy.kind, mean, trainer.policy.low, trainer.policy.high)[0]
+
+    returns = referee.gymnasium_returns(lambda o: np.asarray(act(o)), gym_id, episodes, seed=key)
+    return {"run": run_dir, "seed": seeds[seed_index], "gymnasium": gym_id,
+            "env_steps": int(np.asarray(export["env_steps"])[seed_index]), "episodes": episodes,
+            "return_mean": float(returns.mean()), "return_std": float(returns.std()), "returns": returns.tolist()}
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m imarl_jax.evaluate", description=__doc__.split("\n")[0])
     parser.add_argument("--run", required=True)
     parser.add_argument("--seed", type=int, default=0, help="index of the seed within the run")
     parser.add_argument("--all-seeds", action="store_true", help="one JSON line per seed of the run")
     parser.add_argument("--episodes", type=int, default=10)
+    parser.add_argument("--gymnasium", default=None, metavar="ID", help="referee: roll out in Gymnasium's ID (e.g. Hopper-v4)")
     args = parser.parse_args(argv)
+
+    def one(i):
+        if args.gymnasium:
+            return evaluate_in_gymnasium(args.run, args.gymnasium, i, args.episodes)
+        return evaluate_run(args.run, i, args.episodes)
+
     if args.all_seeds:
         from imarl_jax import checkpoint
         for i in range(len(checkpoint.load_export(args.run)["meta"]["seeds"])):
-            print(json.dumps(evaluate_run(args.run, i, args.episodes)), flush=True)
+            print(json.dumps(one(i)), flush=True)
     else:
-        print(json.dumps(evaluate_run(args.run, args.seed, args.episodes)))
+        print(json.dumps(one(args.seed)))
 
 
 main = cli_main(main)

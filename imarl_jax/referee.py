@@ -8,6 +8,7 @@ that what was learned in MJX holds in the standard simulator.
 
 from __future__ import annotations
 
+import functools
 import warnings
 from typing import Callable
 
@@ -25,6 +26,23 @@ def make_gymnasium(gym_id: str):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         return gymnasium.make(gym_id)
+
+
+@functools.lru_cache(maxsize=None)
+def _rollout(env):
+    """One compiled program per environment: reset to (qpos, qvel), then a scan of `step`."""
+    @jax.jit
+    def rollout(qpos, qvel, actions):
+        state, obs = env.state_from(qpos, qvel)
+
+        def one(state, action):
+            state, obs, reward, terminated, _, _ = env.step(state, action[None])
+            return state, (obs[0], reward[0], terminated[0])
+
+        _, (obs_t, reward, terminated) = jax.lax.scan(one, state, actions)
+        return jnp.concatenate([obs, obs_t]), reward, terminated
+
+    return rollout
 
 
 def parity(env, steps: int = 100, seed: int = 0, action_scale: float = 0.5) -> dict:
@@ -49,19 +67,8 @@ def parity(env, steps: int = 100, seed: int = 0, action_scale: float = 0.5) -> d
         g_reward.append(r)
         g_terminated.append(terminated)
 
-    @jax.jit
-    def rollout(qpos, qvel, actions):
-        state, obs = env.state_from(qpos, qvel)
-
-        def one(state, action):
-            state, obs, reward, terminated, _, _ = env.step(state, action[None])
-            return state, (obs[0], reward[0], terminated[0])
-
-        _, (obs_t, reward, terminated) = jax.lax.scan(one, state, actions)
-        return jnp.concatenate([obs, obs_t]), reward, terminated
-
     f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
-    obs, reward, terminated = (np.asarray(x) for x in rollout(f32(qpos), f32(qvel), f32(actions)))
+    obs, reward, terminated = (np.asarray(x) for x in _rollout(env)(f32(qpos), f32(qvel), f32(actions)))
     g_obs = np.asarray(g_obs)
     obs_error = np.abs(obs.astype(np.float64) - g_obs).max(axis=1) / (1.0 + np.abs(g_obs).max(axis=1))
     first = int(np.argmax(g_terminated)) if any(g_terminated) else None

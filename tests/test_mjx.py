@@ -58,26 +58,55 @@ def test_solver_settings_are_options_and_validated():
         envs.make("hopper", solver_iterations="many")
 
 
-@pytest.mark.slow
-def test_reset_noise_truncation_and_the_unhealthy_rule():
-    env = envs.make("hopper", episode_length=3)
+def test_reset_noise_the_unhealthy_rule_and_the_velocity_clip():
+    env = envs.make("hopper")
     state, obs = jax.jit(env.reset)(jax.random.PRNGKey(0))
     qpos0 = env.models[0].qpos0
     assert obs.shape == (1, 11) and state.data.qpos.shape == (6,)
     noise = np.asarray(state.data.qpos) - qpos0
     assert 0 < np.abs(noise).max() <= env.reset_noise_scale
-    step = jax.jit(env.step)
-    flags = []
-    for _ in range(3):
-        state, obs, reward, terminated, truncated, info = step(state, jnp.zeros((1, 3)))
-        flags.append((bool(terminated[0]), bool(truncated[0])))
-        assert reward.shape == (1,) and np.isfinite(float(reward[0]))
-    assert flags == [(False, False), (False, False), (False, True)]
-    # Unhealthy: torso below 0.7 or tilted past 0.2 rad; any state entry beyond +-100.
+    # Unhealthy: torso below 0.7 or tilted past 0.2 rad; any entry of qpos[2:], qvel beyond +-100.
     qpos, zero = jnp.asarray(qpos0, jnp.float32), jnp.zeros(6)
     healthy = jax.jit(jax.vmap(env.is_healthy))
     cases = [(qpos, zero), (qpos.at[1].set(0.69), zero), (qpos.at[2].set(0.21), zero), (qpos, zero.at[3].set(101.0))]
     assert healthy(*map(jnp.stack, zip(*cases))).tolist() == [True, False, False, False]
-    # The velocity entries of the observation are clipped to +-10, as in v4.
-    _, obs = jax.jit(env.state_from)(qpos, zero.at[3].set(50.0))
-    assert float(obs[0, 5 + 3]) == 10.0
+    # The velocity entries of the observation are clipped to +-10, as in v4 (the swimmer's are not).
+    fast = state.replace(data=state.data.replace(qvel=zero.at[3].set(50.0)))
+    assert float(env.observe(fast)[0, 5 + 3]) == 10.0
+
+
+def test_checkpoints_hold_the_zero_size_arrays_of_mjx_data(tmp_path):
+    """MJX data has zero-size fields (no activations, no contacts in the swimmer); orbax refuses
+    them, so `checkpoint.save` stores stand-ins and restoring gives the original shapes back."""
+    from imarl_jax import checkpoint
+    tree = {"act": jnp.zeros((2, 0)), "qpos": jnp.arange(6.0).reshape(2, 3), "t": jnp.int32(7)}
+    checkpoint.save(str(tmp_path), tree, step=5)
+    back = checkpoint.restore_tree(str(tmp_path / "checkpoints" / "5"), jax.eval_shape(lambda: tree))
+    assert back["act"].shape == (2, 0)
+    np.testing.assert_array_equal(back["qpos"], tree["qpos"])
+    assert int(back["t"]) == 7
+
+
+@pytest.mark.slow
+def test_hopper_trains_records_demonstrations_and_is_refereed(tmp_path):
+    """The training loop on an MJX task (one agent, episodes that terminate early or are truncated)
+    end to end: train with checkpoints, record expert demonstrations, evaluate in Gymnasium.
+    (Resuming is tested on the swarm; MJX states in checkpoints by the zero-size test above.)"""
+    from imarl_jax import config as cfg, demos, evaluate, train
+    small = ["train.num_envs=4", "train.log_every=128", "train.checkpoint_every=128", "train.progress=false",
+             "replay.capacity=1024", "replay.start_size=256", "replay.refresh_every=32", "vracer.batch_size=16",
+             "networks.policy_width=16", "env.episode_length=50", "train.eval_episodes=0"]
+    run_dir = str(tmp_path / "hopper")
+    config = cfg.load_config("configs/hopper_rl.yaml", small + ["train.total_steps=512"])
+    summary = train.run(config, run_dir, echo=lambda *a: None)
+    assert summary["finished"] and summary["env_steps"] == 512 and summary["checkpoint"] == 512
+    rows = [r for r in map(__import__("json").loads, open(f"{run_dir}/metrics.jsonl")) if r["episodes"] > 0]
+    assert rows and all(np.isfinite(r["episode_return"]) for r in rows)
+    lengths = [r["episode_length"] for r in rows]
+    assert min(lengths) < 50 and max(lengths) <= 50  # a young hopper falls (terminations); none runs past 50
+    out = str(tmp_path / "expert.npz")
+    demos.record_from_run(run_dir, out, episodes=2)
+    d = demos.load(out, env_name="hopper", num_agents=1)
+    assert d.obs.shape == (2, 50, 1, 11) and np.all(d.lengths <= 50)
+    refereed = evaluate.evaluate_in_gymnasium(run_dir, "Hopper-v4", episodes=2)
+    assert len(refereed["returns"]) == 2 and np.isfinite(refereed["return_mean"])

@@ -1,0 +1,45 @@
+# IRL on the walker2d validation task (SPEC 6): 100 demonstrations recorded from the V-RACER expert
+# (configs/walker2d_rl.yaml), 5 M environment steps, the learned reward replacing the environment's
+# for the policy; `episode_return` in the metrics stays Gymnasium's own reward. Record the
+# demonstrations first:
+#   python -m imarl_jax.demos from-run --run runs/walker2d_rl --episodes 100 --out data/walker2d_expert.npz
+env:
+  name: walker2d
+  episode_length: 1000
+  solver_iterations: 100
+  ls_iterations: 50
+train:
+  total_steps: 5000000
+  num_envs: 32
+  log_every: 64000
+  checkpoint_every: 1024000
+  updates_per_step: 1.0
+replay:
+  capacity: 262144
+  start_size: 131072
+  refresh_every: 512
+vracer:
+  gamma: 0.995
+  batch_size: 128
+  cutoff: 4.0
+  target_off_policy: 0.1
+  beta: 0.3
+  annealing: 0.0
+  learning_rate: 1.0e-4
+  distribution: clipped_normal
+  initial_std: 0.2
+networks:
+  policy_width: 128
+  policy_depth: 2
+  reward_width: 64
+  reward_depth: 2
+gcl:
+  enabled: true
+  demos: data/walker2d_expert.npz
+  reward_input: state_action
+  reward_every: 9984          # a multiple of num_envs near SPEC 5's 10,000
+  demo_batch: 16
+  background_batch: 16
+  background_size: 512
+  pooling: full
+  learning_rate: 1.0e-4
