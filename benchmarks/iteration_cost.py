@@ -32,6 +32,27 @@ def timed(advance, state, hp, step, demos):
     return state, time.perf_counter() - start
 
 
+def prepare(config_path: str, overrides: list[str], seeds: int, iterations: int, phase: str):
+    """A trainer and seed-batched states ready for `iterations` (rounded to blocks) timed
+    iterations of `phase`: "fill" from iteration 0, "learn" from a replay already past a
+    start size of 1000. Returns (config, trainer, hp, demos, state, first iteration, n, advance)."""
+    extra = ["replay.start_size=1000"] if phase == "learn" else []
+    config = cfg.load_config(config_path, extra + overrides)
+    train.ensure_demos(config)
+    trainer = train.make_train(config)
+    hp, demos = trainer.hparams(), trainer.demo_data()
+    b = trainer.block_length
+    n = max(b, iterations // b * b)
+    state = train.init_states(trainer, list(range(seeds)))
+    first = trainer.learning_starts() if phase == "learn" else 0
+    if phase == "fill" and n * 2 > trainer.learning_starts():
+        raise SystemExit(f"--iterations {n}: learning would start before the timed call ends "
+                         f"(at iteration {trainer.learning_starts()})")
+    if first:
+        state, _ = train.make_advance(trainer, first)(state, hp, jnp.int32(0), demos)
+    return config, trainer, hp, demos, state, first, n, train.make_advance(trainer, n)
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--config", default="configs/swarm_rl.yaml")
@@ -41,21 +62,8 @@ def main(argv=None) -> None:
     parser.add_argument("--set", action="append", default=[])
     args = parser.parse_args(argv)
     for phase in args.phases:
-        extra = ["replay.start_size=1000"] if phase == "learn" else []
-        config = cfg.load_config(args.config, extra + args.set)
-        train.ensure_demos(config)
-        trainer = train.make_train(config)
-        hp, demos = trainer.hparams(), trainer.demo_data()
-        b = trainer.block_length
-        n = max(b, args.iterations // b * b)
-        state = train.init_states(trainer, list(range(args.seeds)))
-        first = trainer.learning_starts() if phase == "learn" else 0
-        if phase == "fill" and n * 2 > trainer.learning_starts():
-            raise SystemExit(f"--iterations {n}: learning would start before the timed call ends "
-                             f"(at iteration {trainer.learning_starts()})")
-        if first:
-            state, _ = train.make_advance(trainer, first)(state, hp, jnp.int32(0), demos)
-        advance = train.make_advance(trainer, n)
+        config, trainer, hp, demos, state, first, n, advance = prepare(args.config, args.set, args.seeds,
+                                                                        args.iterations, phase)
         state, compile_s = timed(advance, state, hp, first, demos)
         state, wall = timed(advance, state, hp, first + n, demos)
         print(json.dumps({"benchmark": "iteration_cost", "config": args.config, "phase": phase,

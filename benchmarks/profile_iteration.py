@@ -22,12 +22,13 @@ import tempfile
 import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
+import iteration_cost  # noqa: E402
 from imarl_jax import config as cfg  # noqa: E402
-from imarl_jax import train  # noqa: E402
 
 
 def device_events(trace_dir: str) -> tuple[list[dict], list[str]]:
@@ -52,16 +53,8 @@ def main(argv=None) -> None:
     parser.add_argument("--top", type=int, default=40)
     parser.add_argument("--set", action="append", default=[])
     args = parser.parse_args(argv)
-    config = cfg.load_config(args.config, ["replay.start_size=1000"] + args.set)
-    train.ensure_demos(config)
-    trainer = train.make_train(config)
-    hp, demos = trainer.hparams(), trainer.demo_data()
-    b = trainer.block_length
-    n = max(b, args.iterations // b * b)
-    state = train.init_states(trainer, list(range(args.seeds)))
-    first = trainer.learning_starts()
-    state, _ = train.make_advance(trainer, first)(state, hp, jnp.int32(0), demos)
-    advance = train.make_advance(trainer, n)
+    _, _, hp, demos, state, first, n, advance = iteration_cost.prepare(args.config, args.set, args.seeds,
+                                                                       args.iterations, "learn")
     state, _ = advance(state, hp, jnp.int32(first), demos)  # compile
     jax.block_until_ready(state)
     trace_dir = tempfile.mkdtemp()
