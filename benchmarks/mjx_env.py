@@ -60,7 +60,7 @@ def brax_peer(task: str):
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--tasks", nargs="+", default=["swimmer", "hopper", "walker2d"])
+    parser.add_argument("--tasks", nargs="*", default=["swimmer", "hopper", "walker2d"])
     parser.add_argument("--sizes", nargs="+", type=int, default=[1, 64, 1024, 4096])
     parser.add_argument("--steps", type=int, default=100)
     parser.add_argument("--solver-iterations", type=int, default=100)

@@ -1,33 +1,35 @@
 #!/usr/bin/env bash
-# One device call (about 7 min; run from the repository root on the device): XLA command-buffer
-# variants of a learning iteration, then forward RL (4 seeds) and the IRL grid (exact and tempered
-# weights, 4 seeds each) side by side with the fastest flags, each stopping at a time limit with
-# a checkpoint; light run directories come back as $OUT/swarm_rl.tar and $OUT/swarm_irl.tar.
-# Written for the device tool ($OUT); session 4 could not get a machine to run it.
-export PYTHONUNBUFFERED=1
+# One device call (BUDGET seconds of script time, default 540; run from the repository root on
+# the device): XLA command-buffer variants of a learning iteration, then forward RL (4 seeds) and
+# the IRL grid (exact and tempered weights, 4 seeds each: 8 programs in one) side by side with the
+# fastest flags, each stopping at a time limit with a checkpoint. Light run directories (no
+# checkpoints) come back as $OUT/swarm_rl.tar and $OUT/swarm_irl.tar; continue with
+# benchmarks/device/resume.sh while the machine stays warm.
+export PYTHONUNBUFFERED=1 JAX_COMPILATION_CACHE_DIR=$PWD/.jax_cache
+BUDGET=${BUDGET:-540}
 T0=$(date +%s)
 nvidia-smi --query-gpu=name --format=csv,noheader | tee $OUT/gpu.txt
 (python -m imarl_jax.demos swarm --num 50 --min-rotation 0.8 --seed 0 --out data/swarm_milling.npz --no-progress > $OUT/demos.log 2>&1) &
 V1="--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"
-V2="$V1 --xla_gpu_command_buffer_unroll_loops=true"
 for flags in "$V1" ""; do
-  XLA_FLAGS="$flags" XLA_PYTHON_CLIENT_MEM_FRACTION=0.2 timeout 60 python benchmarks/iteration_cost.py --phases learn --seeds 4 --iterations 1000 2>&1 | tail -1 | tee -a $OUT/variants.jsonl
+  XLA_FLAGS="$flags" XLA_PYTHON_CLIENT_MEM_FRACTION=0.2 timeout 70 python benchmarks/iteration_cost.py --phases learn --seeds 4 --iterations 1000 2>&1 | tail -1 | tee -a $OUT/variants.jsonl
 done
 BEST=$(python - <<'PY'
 import json, os
-best = ("", 1e9)
+times = {}  # flags -> ms per iteration; a variant that crashed has no line
 for line in open(os.environ["OUT"] + "/variants.jsonl"):
-    try: d = json.loads(line)
-    except Exception: continue
-    if d["ms_per_iteration"] < best[1]: best = (d["xla_flags"], d["ms_per_iteration"])
-print(best[0])
+    try: d = json.loads(line); times[d["xla_flags"]] = d["ms_per_iteration"]
+    except Exception: pass
+base = times.get("", float("inf"))
+faster = [f for f, t in times.items() if f and t < 0.95 * base]  # worth it only if clearly faster
+print(min(faster, key=times.get) if faster else "")
 PY
 )
+echo "$BEST" > .best_xla_flags
 echo "best flags: '$BEST' after $(( $(date +%s) - T0 )) s"; wait
-LEFT=$(( 340 - ($(date +%s) - T0) - 60 ))
+LEFT=$(( BUDGET - ($(date +%s) - T0) - 100 ))
 O="--no-progress --set train.checkpoint_every=100000000 --set train.keep_checkpoints=1 --time-limit $LEFT"
-(XLA_FLAGS="$BEST" XLA_PYTHON_CLIENT_MEM_FRACTION=0.3 timeout $(( LEFT + 100 )) python -m imarl_jax.train --config configs/swarm_rl.yaml --seeds 4 $O --out runs/swarm_rl > $OUT/rl.log 2>&1) &
-XLA_FLAGS="$BEST" XLA_PYTHON_CLIENT_MEM_FRACTION=0.55 timeout $(( LEFT + 100 )) python -m imarl_jax.train --config configs/swarm_irl.yaml --seeds 4 --sweep gcl.weight_temperature=1,1000 $O --out runs/swarm_irl > $OUT/irl.log 2>&1; wait
-light() { tar cf $OUT/$2.tar -C $1 $(cd $1 && ls *.json *.jsonl *.yaml export.npz 2>/dev/null); }
-light runs/swarm_rl swarm_rl; light runs/swarm_irl swarm_irl
+(XLA_FLAGS="$BEST" XLA_PYTHON_CLIENT_MEM_FRACTION=0.3 timeout $(( LEFT + 90 )) python -m imarl_jax.train --config configs/swarm_rl.yaml --seeds 4 $O --out runs/swarm_rl > $OUT/rl.log 2>&1) &
+XLA_FLAGS="$BEST" XLA_PYTHON_CLIENT_MEM_FRACTION=0.6 timeout $(( LEFT + 90 )) python -m imarl_jax.train --config configs/swarm_irl.yaml --seeds 4 --sweep gcl.weight_temperature=1,1000 $O --out runs/swarm_irl > $OUT/irl.log 2>&1; wait
+bash benchmarks/device/light.sh runs/swarm_rl swarm_rl; bash benchmarks/device/light.sh runs/swarm_irl swarm_irl
 tail -3 $OUT/rl.log $OUT/irl.log; echo "total $(( $(date +%s) - T0 )) s"
