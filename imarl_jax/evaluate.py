@@ -1,13 +1,15 @@
 """Roll out a trained policy's mean action and summarise the environment return.
 
     python -m imarl_jax.evaluate --run runs/NAME [--seed i | --all-seeds] [--episodes K]
-                                 [--gymnasium Hopper-v4]
+                                 [--gymnasium Hopper-v4] [--set env.KEY=VALUE ...]
 
 Prints one JSON object (one per seed with --all-seeds): mean and spread of the environment return
 over K episodes and, on the swarm, the time-averaged rotation and polarization of each episode.
 Reads the run's light export (`export.npz`), so a run trained on a GPU is evaluated anywhere.
 With `--gymnasium ID` the episodes run in Gymnasium's own CPU environment instead of MJX (the
-referee: what was learned in MJX must hold in the standard simulator).
+referee: what was learned in MJX must hold in the standard simulator). `--set` changes the
+environment only (`env.*`): e.g. `env.solver_iterations=16` (what a cheaper MJX solver does to a
+trained policy's return) or `env.num_fish=50` on the swarm (the same policy in a larger school).
 """
 
 from __future__ import annotations
@@ -66,15 +68,19 @@ def summarise(traj: dict) -> dict:
     return out
 
 
-def load_policy(run_dir: str, seed_index: int = 0, step: int | None = None):
-    """(trainer, policy params, scaler, seeds, export) of one seed, from the light export."""
+def load_policy(run_dir: str, seed_index: int = 0, step: int | None = None, env_overrides: Sequence[str] = ()):
+    """(trainer, policy params, scaler, seeds, export) of one seed, from the light export;
+    `env_overrides` ("env.KEY=VALUE") change the environment the trainer builds."""
     import os
 
     from envs.schema import ConfigError
     from imarl_jax import checkpoint, train
     from imarl_jax.config import load_config
 
-    config = load_config(os.path.join(run_dir, "config.yaml"))
+    for item in env_overrides:
+        if not item.startswith("env."):
+            raise ConfigError(f"--set {item}: evaluate only changes the environment (env.KEY=VALUE)")
+    config = load_config(os.path.join(run_dir, "config.yaml"), env_overrides)
     export = checkpoint.load_export(run_dir, step)
     seeds = export["meta"]["seeds"]
     if not 0 <= seed_index < len(seeds):
@@ -87,10 +93,13 @@ def load_policy(run_dir: str, seed_index: int = 0, step: int | None = None):
     return trainer, params, scaler, seeds, export
 
 
-def evaluate_run(run_dir: str, seed_index: int = 0, episodes: int = 10, key: int = 12345) -> dict:
-    trainer, params, scaler, seeds, export = load_policy(run_dir, seed_index)
+def evaluate_run(run_dir: str, seed_index: int = 0, episodes: int = 10, key: int = 12345,
+                 env_overrides: Sequence[str] = ()) -> dict:
+    trainer, params, scaler, seeds, export = load_policy(run_dir, seed_index, env_overrides=env_overrides)
     traj = rollout_mean_policy(trainer, params, scaler, jax.random.PRNGKey(key), episodes)
     out = {"run": run_dir, "seed": seeds[seed_index], "env_steps": int(np.asarray(export["env_steps"])[seed_index])}
+    if env_overrides:
+        out["env_overrides"] = list(env_overrides)
     out.update(summarise(jax.device_get(traj)))
     return out
 
@@ -123,12 +132,17 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--all-seeds", action="store_true", help="one JSON line per seed of the run")
     parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument("--gymnasium", default=None, metavar="ID", help="referee: roll out in Gymnasium's ID (e.g. Hopper-v4)")
+    parser.add_argument("--set", action="append", default=[], metavar="env.KEY=VALUE",
+                        help="change the environment (MJX rollouts; e.g. env.solver_iterations=16)")
     args = parser.parse_args(argv)
+    if args.gymnasium and args.set:
+        from envs.schema import ConfigError
+        raise ConfigError("--set: not with --gymnasium (the referee's environment is Gymnasium's own)")
 
     def one(i):
         if args.gymnasium:
             return evaluate_in_gymnasium(args.run, args.gymnasium, i, args.episodes)
-        return evaluate_run(args.run, i, args.episodes)
+        return evaluate_run(args.run, i, args.episodes, env_overrides=args.set)
 
     if args.all_seeds:
         from imarl_jax import checkpoint

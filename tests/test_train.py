@@ -160,6 +160,12 @@ def test_resume_continues_exactly_and_evaluate(tmp_path):
     report = evaluate.evaluate_run(str(tmp_path / "full"), seed_index=1, episodes=3)
     assert report["seed"] == 1 and report["episodes"] == 3 and len(report["rotation"]) == 3
     assert np.isfinite(report["return_mean"])
+    # The same policy in another environment (here a larger school): only env.* may change.
+    bigger = evaluate.evaluate_run(str(tmp_path / "full"), seed_index=1, episodes=1,
+                                   env_overrides=["env.num_fish=7"])
+    assert bigger["env_overrides"] and np.isfinite(bigger["return_mean"])
+    with pytest.raises(cfg.ConfigError, match="only changes the environment"):
+        evaluate.evaluate_run(str(tmp_path / "full"), episodes=1, env_overrides=["vracer.gamma=0.9"])
 
 
 def test_nan_stops_with_intact_checkpoint(tmp_path):
