@@ -1,15 +1,18 @@
-"""Training throughput on the swarm configuration, one JSON line per case.
+"""Training throughput of the swarm (and MJX Hopper) configurations, one JSON line per case.
 
-    python benchmarks/train_throughput.py [--cases forward_rl irl] [--seeds 1 8] [--iterations 2000]
+    python benchmarks/train_throughput.py [--cases forward_rl irl hopper_rl hopper_irl] [--seeds 1 8]
+                                          [--iterations 2000]
 
 Cases: `forward_rl` (configs/swarm_rl.yaml) and `irl` (configs/swarm_irl.yaml, whose demonstration
-file is generated first if missing). Replay is filled past `start_size` (set small here, so
-updates start at once) before timing; each case reports policy updates and environment steps per
-second of `advance`, compile time and the bytes of training state per seed (the replay memory
-dominates). The IRL case adds the time of one reward update (background insert with its cache
-row and columns, the Adam step, the replay reward refresh and V-tbc recomputation) and the share
-of the wall time that reward updates take at the configured `gcl.reward_every`; compare its
-`wall_s` with the forward case's at the same iterations for the IRL/RL ratio.
+file is generated first if missing); `hopper_rl` and `hopper_irl` (configs/hopper_*.yaml; the IRL
+case needs data/hopper_expert.npz, recorded from an expert run with `demos from-run`). Replay is
+filled past `start_size` (set small here, so updates start at once) before timing; each case
+reports policy updates and environment steps per second of `advance`, compile time and the bytes
+of training state per seed (the replay memory dominates). The IRL cases add the time of one
+reward update (background insert with its cache row and columns, the Adam step, the replay reward
+refresh and V-tbc recomputation) and the share of the wall time that reward updates take at the
+configured `gcl.reward_every`; compare their `wall_s` with the forward case's at the same
+iterations for the IRL/RL ratio.
 """
 
 import argparse
@@ -30,7 +33,8 @@ def state_bytes(state) -> int:
     return sum(x.size * x.dtype.itemsize for x in jax.tree_util.tree_leaves(state))
 
 
-CONFIGS = {"forward_rl": "configs/swarm_rl.yaml", "irl": "configs/swarm_irl.yaml"}
+CONFIGS = {"forward_rl": "configs/swarm_rl.yaml", "irl": "configs/swarm_irl.yaml",
+           "hopper_rl": "configs/hopper_rl.yaml", "hopper_irl": "configs/hopper_irl.yaml"}
 
 
 def time_reward_update(trainer, state, hp, demos, repeats: int = 5) -> float:
@@ -81,19 +85,21 @@ def measure(config, seeds: int, iterations: int, case: str) -> dict:
             "jax": jax.__version__}
 
 
-def main() -> None:
+def main(argv=None) -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--cases", nargs="+", default=["forward_rl"], choices=sorted(CONFIGS))
     parser.add_argument("--set", action="append", default=[])
     parser.add_argument("--seeds", type=int, nargs="+", default=[1, 8])
     parser.add_argument("--iterations", type=int, default=2000)
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     for case in args.cases:
         config = cfg.load_config(CONFIGS[case], ["replay.start_size=2048", *args.set])
         train.ensure_demos(config)
         for s in args.seeds:
             print(json.dumps(measure(config, s, args.iterations, case)), flush=True)
 
+
+main = cfg.cli_main(main)  # a missing demonstration file or a bad --set: one line, exit code 2
 
 if __name__ == "__main__":
     main()
