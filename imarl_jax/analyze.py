@@ -41,6 +41,16 @@ def episode_series(rows: list[dict], seed: int, key: str) -> tuple[np.ndarray, n
     return np.asarray([k[0] for k in kept], np.float64), np.asarray([k[1] for k in kept], np.float64)
 
 
+def first_crossing(steps: np.ndarray, values: np.ndarray, threshold: float, window: int = 100) -> float | None:
+    """The first episode end step at which the running median of the last `window` episodes (the
+    plotted curve) exceeds `threshold`; None if it never does."""
+    if len(values) == 0:
+        return None
+    median = plots.running_band(values, window)[0]
+    above = np.nonzero(median > threshold)[0]
+    return float(steps[above[0]]) if above.size else None
+
+
 def rotate_about_z(vectors: jax.Array, angle: jax.Array) -> jax.Array:
     c, s = jnp.cos(angle), jnp.sin(angle)
     x, y, z = vectors[..., 0], vectors[..., 1], vectors[..., 2]
@@ -118,6 +128,9 @@ def analyze(run_dir: str, seed: int = 0, out: str | None = None, episodes: int =
         model = reward_lib.load(run_dir, seed)
 
     numbers: dict = {"run": run_dir, "seed": seeds[seed], "env_steps": int(np.asarray(export["env_steps"])[seed])}
+    if swarm_env:  # the paper's milestone: running median of training-episode rotation above 0.8
+        numbers["steps_to_rotation_median_0.8"] = {
+            str(s): first_crossing(*episode_series(rows, s, "rotation"), 0.8) for s in seeds}
     learned = jax.device_get(evaluate.rollout_mean_policy(trainer, params, scaler, jax.random.PRNGKey(7), episodes,
                                                           record=True))
     numbers["evaluation"] = evaluate.summarise(learned)

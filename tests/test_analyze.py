@@ -47,3 +47,12 @@ def test_rotate_about_z_keeps_z_and_norm():
     out = np.asarray(analyze.rotate_about_z(v, np.pi / 2))
     np.testing.assert_allclose(out[0], [0.0, 1.0, 0.5], atol=1e-6)
     np.testing.assert_allclose(np.linalg.norm(out, axis=-1), np.linalg.norm(v, axis=-1), rtol=1e-6)
+
+
+def test_first_crossing_of_the_running_median():
+    steps = np.arange(1, 301, dtype=np.float64) * 1000
+    values = np.where(np.arange(300) < 150, 0.1, 0.9)  # jumps at episode 150
+    # The median of the last 100 exceeds 0.8 once more than half of them are 0.9: episode 200.
+    assert analyze.first_crossing(steps, values, 0.8) == steps[200]
+    assert analyze.first_crossing(steps, values, 0.95) is None
+    assert analyze.first_crossing(steps[:0], values[:0], 0.8) is None
