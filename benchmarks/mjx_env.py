@@ -1,7 +1,7 @@
 """Environment steps per second of the MJX tasks, one JSON line per (task, E).
 
     python benchmarks/mjx_env.py [--tasks swimmer hopper walker2d] [--sizes 1 64 1024 4096]
-                                 [--steps 100] [--solver-iterations 100] [--brax]
+                                 [--steps 100] [--solver-iterations 16] [--brax]
 
 Each case jits `steps` vmapped steps of E environments as one scan (random actions in the box,
 no resets: the physics cost is what is measured) and reports environment steps per second and the
@@ -46,7 +46,7 @@ def time_steps(reset, step, act_dim: int, low: float, high: float, size: int, st
 
 
 def ours(task: str, iterations: int):
-    env = envs.make(task, solver_iterations=iterations)
+    env = envs.make(task, solver_iterations=iterations, ls_iterations=max(1, iterations // 2))
     reset = lambda k: env.reset(k)[0]  # noqa: E731
     step = lambda s, a: env.step(s, a[None])[0]  # noqa: E731
     return reset, step, env.act_dim, env.action_low, env.action_high
@@ -63,7 +63,7 @@ def main(argv=None) -> None:
     parser.add_argument("--tasks", nargs="*", default=["swimmer", "hopper", "walker2d"])
     parser.add_argument("--sizes", nargs="+", type=int, default=[1, 64, 1024, 4096])
     parser.add_argument("--steps", type=int, default=100)
-    parser.add_argument("--solver-iterations", type=int, default=100)
+    parser.add_argument("--solver-iterations", type=int, default=16, help="line search: half of it")
     parser.add_argument("--brax", action="store_true", help="also Brax's MJX hopper and walker2d")
     args = parser.parse_args(argv)
     cases = [("imarl_jax", t) for t in args.tasks]

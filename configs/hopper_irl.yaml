@@ -6,8 +6,8 @@
 env:
   name: hopper
   episode_length: 1000
-  solver_iterations: 100
-  ls_iterations: 50
+  solver_iterations: 16      # Gymnasium's XML says 100 / 50; same parity and return (docs/RESULTS.md)
+  ls_iterations: 8
 train:
   total_steps: 5000000
   num_envs: 32

@@ -5,8 +5,8 @@
 env:
   name: walker2d
   episode_length: 1000
-  solver_iterations: 100     # Gymnasium's XML; docs/RESULTS.md has what fewer would cost
-  ls_iterations: 50
+  solver_iterations: 16      # Gymnasium's XML says 100 / 50; same parity and return (docs/RESULTS.md)
+  ls_iterations: 8
 train:
   total_steps: 10000000
   num_envs: 32

@@ -17,7 +17,10 @@ TimeLimit of the registered v4 tasks). One agent: per-agent arrays have a leadin
 MJX data is `state.data`.
 
 Solver settings are options (`env.solver_iterations`, `env.ls_iterations`): MJX's cost per step
-grows with them; docs/RESULTS.md records what fewer iterations cost in parity with Gymnasium.
+grows with them (a vmapped batch iterates until its slowest environment converges). The default,
+16 / 8 instead of the XML's 100 / 50, is measured (docs/RESULTS.md): the same parity with
+Gymnasium on all three tasks to every digit, the same return of a trained Hopper policy, 17-19%
+faster on the CPU. 4 / 2 breaks Walker2d's parity.
 """
 
 from __future__ import annotations
@@ -66,8 +69,8 @@ TASKS = {
 @dataclasses.dataclass(frozen=True)
 class LocomotionParams:
     episode_length: int = spec(1000, low=1, doc="the v4 TimeLimit")
-    solver_iterations: int = spec(100, low=1, doc="MJX constraint solver iterations (Gymnasium's XML: 100)")
-    ls_iterations: int = spec(50, low=1, doc="MJX line-search iterations (Gymnasium's XML: 50)")
+    solver_iterations: int = spec(16, low=1, doc="MJX constraint solver iterations (Gymnasium's XML: 100)")
+    ls_iterations: int = spec(8, low=1, doc="MJX line-search iterations (Gymnasium's XML: 50)")
     reset_noise_scale: float | None = spec(None, low=0.0, doc="None: the task's v4 default")
 
 

@@ -51,7 +51,8 @@ def test_interface_sizes_and_bounds_match_the_v4_spaces():
 def test_solver_settings_are_options_and_validated():
     env = envs.make("hopper", solver_iterations=4, ls_iterations=2)
     assert (env.models[0].opt.iterations, env.models[0].opt.ls_iterations) == (4, 2)
-    assert envs.make("hopper").models[0].opt.iterations == 100  # Gymnasium's XML
+    default = envs.make("hopper").models[0].opt  # measured choice (docs/RESULTS.md); the XML says 100 / 50
+    assert (default.iterations, default.ls_iterations) == (16, 8)
     with pytest.raises(envs.ConfigError, match="env.solver_iterations"):
         envs.make("hopper", solver_iterations=0)
     with pytest.raises(envs.ConfigError, match="env.solver_iterations"):
