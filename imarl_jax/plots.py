@@ -147,20 +147,24 @@ def per_fish_reward(rewards: np.ndarray, t: int):
 def validation(steps: np.ndarray, env_return: np.ndarray, learned_return: np.ndarray | None,
                expert_return: float | None, title: str, window: int = 100):
     """MuJoCo validation: IRL environment return (running median, 80% band), the learned-reward
-    return and the expert's return, against environment steps."""
+    return (on its own axis, right: its scale is the reward network's bound, not the task's) and
+    the expert's return, against environment steps."""
     fig, ax = plt.subplots(figsize=(6.4, 4.0))
     median, lo, hi = running_band(env_return, window)
-    ax.plot(steps, median, label="IRL policy, environment return")
+    lines = ax.plot(steps, median, label="IRL policy, environment return")
     ax.fill_between(steps, lo, hi, alpha=0.2, linewidth=0)
-    if learned_return is not None:
-        ax.plot(steps, learned_return, label="IRL policy, learned-reward return")
     if expert_return is not None:
-        ax.axhline(expert_return, color="k", linestyle="--", linewidth=1, label="expert (environment return)")
+        lines.append(ax.axhline(expert_return, color="k", linestyle="--", linewidth=1,
+                                label="expert (environment return)"))
+    if learned_return is not None:
+        right = ax.twinx()
+        lines += right.plot(steps, learned_return, color="tab:orange", label="IRL policy, learned-reward return")
+        right.set_ylabel("learned-reward return", color="tab:orange")
     ax.set_xlabel("environment steps")
-    ax.set_ylabel("episode return")
+    ax.set_ylabel("environment return")
     ax.set_title(title, fontsize=10)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    ax.legend(lines, [line.get_label() for line in lines], fontsize=8, loc="center left")
     fig.tight_layout()
     return fig
 

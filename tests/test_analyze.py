@@ -35,7 +35,8 @@ def test_every_figure_draws_labelled_axes(tmp_path):
     ]
     for i, fig in enumerate(figures):
         for ax in fig.axes:
-            assert ax.get_xlabel() and ax.get_ylabel(), (i, ax.get_title())
+            # A twin axis (validation's learned-reward scale) shares the x axis it does not draw.
+            assert (ax.get_xlabel() or not ax.xaxis.get_visible()) and ax.get_ylabel(), (i, ax.get_title())
         fig.savefig(tmp_path / f"{i}.png")
         matplotlib.pyplot.close(fig)
     gif = plots.animate(pos, head, str(tmp_path / "a.gif"), every=10)
