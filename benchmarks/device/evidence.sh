@@ -14,17 +14,7 @@ V1="--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"
 for flags in "$V1" ""; do
   XLA_FLAGS="$flags" XLA_PYTHON_CLIENT_MEM_FRACTION=0.2 timeout 70 python benchmarks/iteration_cost.py --phases learn --seeds 4 --iterations 1000 2>&1 | tail -1 | tee -a $OUT/variants.jsonl
 done
-BEST=$(python - <<'PY'
-import json, os
-times = {}  # flags -> ms per iteration; a variant that crashed has no line
-for line in open(os.environ["OUT"] + "/variants.jsonl"):
-    try: d = json.loads(line); times[d["xla_flags"]] = d["ms_per_iteration"]
-    except Exception: pass
-base = times.get("", float("inf"))
-faster = [f for f, t in times.items() if f and t < 0.95 * base]  # worth it only if clearly faster
-print(min(faster, key=times.get) if faster else "")
-PY
-)
+BEST=$(python benchmarks/device/best_flags.py)
 echo "$BEST" > .best_xla_flags
 echo "best flags: '$BEST' after $(( $(date +%s) - T0 )) s"; wait
 LEFT=$(( BUDGET - ($(date +%s) - T0) - 100 ))

@@ -24,17 +24,7 @@ V1="--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"
 for flags in "$V1" ""; do
   XLA_FLAGS="$flags" step 60 variants.jsonl python benchmarks/iteration_cost.py --phases learn --seeds 1 --iterations 2000
 done
-BEST=$(python - <<'PY'
-import json, os
-times = {}
-for line in open(os.environ["OUT"] + "/variants.jsonl"):
-    try: d = json.loads(line); times[d["xla_flags"]] = d["ms_per_iteration"]
-    except Exception: pass
-base = times.get("", float("inf"))
-faster = [f for f, t in times.items() if f and t < 0.95 * base]
-print(min(faster, key=times.get) if faster else "")
-PY
-)
+BEST=$(python benchmarks/device/best_flags.py)
 echo "$BEST" > .best_xla_flags; echo "best flags: '$BEST' at $(( $(date +%s) - T0 )) s"
 XLA_FLAGS="$BEST" step 120 throughput.jsonl python benchmarks/train_throughput.py --cases forward_rl irl --seeds 1 --iterations 2000
 for flags in "" "$V1"; do  # 2b. IRL: is the multi-block call slow without command buffers too?
