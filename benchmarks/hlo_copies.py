@@ -1,0 +1,141 @@
+"""Large copies in the compiled training program, and in which loop they run: one JSON line.
+
+    python benchmarks/hlo_copies.py [--config configs/swarm_rl.yaml] [--seeds 1]
+                                    [--iterations 2000] [--min-mb 1] [--set k=v ...]
+
+Compiles (does not run) one learning `advance` of `--iterations` iterations for the default
+backend, configured as benchmarks/iteration_cost.py's learning phase, and reads XLA's optimised
+HLO: every `copy` / `copy-start` whose result is at least `--min-mb` MB, how often it runs per call (the product of
+the known trip counts of the loops around it; a branch counts as taken, so this is an upper
+bound) and the MB it moves per call; `copy_mb_per_iteration` sums those over the iterations. A
+replay-sized copy inside the per-iteration scan costs a memory sweep per iteration: this finds it
+without a profiler (session 5: the IRL iteration on an H200 was 4x slower in a multi-block call
+than in a one-block call).
+"""
+
+import argparse
+import collections
+import json
+import os
+import re
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+
+from imarl_jax import config as cfg  # noqa: E402
+from imarl_jax import train  # noqa: E402
+
+BYTES = {"f64": 8, "s64": 8, "u64": 8, "f32": 4, "s32": 4, "u32": 4, "bf16": 2, "f16": 2, "s16": 2,
+         "u16": 2, "s8": 1, "u8": 1, "pred": 1}
+COMPUTATION = re.compile(r"^(?:ENTRY )?%?([\w.\-]+) .*\{\s*$")
+INSTRUCTION = re.compile(r"^\s*(?:ROOT )?%?([\w.\-]+) = (.*?) ([\w\-]+)\((.*)$")
+ARRAY = re.compile(r"\b(f64|s64|u64|f32|s32|u32|bf16|f16|s16|u16|s8|u8|pred)\[([\d,]*)\]")
+TRIPS = re.compile(r'"known_trip_count":\{"n":"(\d+)"\}')
+CALLEE = re.compile(r"\b(body|condition|to_apply|calls|true_computation|false_computation|branch_computations)="
+                    r"(\{[^}]*\}|%?[\w.\-]+)")
+
+
+def nbytes(shape_text: str) -> int:
+    total = 0
+    for dtype, dims in ARRAY.findall(shape_text):
+        n = 1
+        for d in filter(None, dims.split(",")):
+            n *= int(d)
+        total += n * BYTES[dtype]
+    return total
+
+
+def parse(hlo: str):
+    """(instructions per computation, callees per computation as (kind, callee, trip count))."""
+    instructions, callees, current = collections.defaultdict(list), collections.defaultdict(list), None
+    for line in hlo.splitlines():
+        m = COMPUTATION.match(line)
+        if m:  # headers start in column 0, instructions are indented
+            current = m.group(1)
+            continue
+        m = INSTRUCTION.match(line)
+        if not m or current is None:
+            continue
+        name, shape, op, rest = m.groups()
+        instructions[current].append((name, shape, op))
+        trips = TRIPS.search(rest)
+        for kind, target in CALLEE.findall(rest):
+            n = int(trips.group(1)) if trips and kind in ("body", "condition") else 1
+            for t in target.strip("{}").split(","):
+                callees[current].append((kind, t.strip().lstrip("%"), n))
+    return instructions, callees
+
+
+def executions(callees, entry: str) -> dict[str, int]:
+    """How often each computation reachable from `entry` runs per call, at most: the product of
+    the known trip counts of the while loops around it (a branch counts as taken)."""
+    runs, stack = {entry: 1}, [entry]
+    while stack:
+        c = stack.pop()
+        for _, target, n in callees.get(c, []):
+            r = runs[c] * n
+            if runs.get(target, 0) < r:
+                runs[target] = r
+                stack.append(target)
+    return runs
+
+
+def large_copies(hlo: str, min_bytes: int):
+    """Copies of at least `min_bytes`, with how often they run per call and the MB moved per
+    call (result size times runs), largest traffic first."""
+    instructions, callees = parse(hlo)
+    entry = next((m.group(1) for line in hlo.splitlines() if line.startswith("ENTRY")
+                  for m in [COMPUTATION.match(line)] if m), None)
+    runs = executions(callees, entry) if entry else {}
+    found = []
+    for comp, rows in instructions.items():
+        for name, shape, op in rows:
+            size = nbytes(shape)
+            if op in ("copy", "copy-start") and size >= min_bytes:
+                n = runs.get(comp, 0)
+                found.append({"computation": comp[:60], "runs_per_call": n, "instruction": name, "op": op,
+                              "mb": round(size / 1e6, 2), "mb_per_call": round(n * size / 1e6, 1),
+                              "shape": shape[:100]})
+    return sorted(found, key=lambda r: -r["mb_per_call"])
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--config", default="configs/swarm_rl.yaml")
+    parser.add_argument("--seeds", type=int, default=1)
+    parser.add_argument("--iterations", type=int, default=2000)
+    parser.add_argument("--min-mb", type=float, default=1.0)
+    parser.add_argument("--top", type=int, default=30)
+    parser.add_argument("--set", action="append", default=[])
+    parser.add_argument("--dump", help="also write the optimised HLO text to this file")
+    args = parser.parse_args(argv)
+    config = cfg.load_config(args.config, ["replay.start_size=1000"] + args.set)  # as iteration_cost's learn phase
+    train.ensure_demos(config)
+    trainer = train.make_train(config)
+    hp, demos = trainer.hparams(), trainer.demo_data()
+    b = trainer.block_length
+    n = max(b, args.iterations // b * b)
+    keys = jnp.stack([jax.random.PRNGKey(s) for s in range(args.seeds)])
+    state = jax.eval_shape(lambda k: jax.vmap(trainer.init, in_axes=(0, None))(k, hp), keys)  # shapes only
+    advance = train.make_advance(trainer, n)
+    hlo = advance.lower(state, hp, jnp.int32(trainer.learning_starts()), demos).compile().as_text()
+    if args.dump:
+        with open(args.dump, "w") as f:
+            f.write(hlo)
+    copies = large_copies(hlo, int(args.min_mb * 1e6))
+    per_iteration = sum(c["mb_per_call"] for c in copies) / n
+    print(json.dumps({"benchmark": "hlo_copies", "config": args.config, "iterations": n, "seeds": args.seeds,
+                      "copies": len(copies), "copy_mb_per_iteration": round(per_iteration, 2),
+                      "top": copies[:args.top], "backend": jax.default_backend(),
+                      "device": getattr(jax.devices()[0], "device_kind", "cpu"), "jax": jax.__version__,
+                      "xla_flags": os.environ.get("XLA_FLAGS", "")}), flush=True)
+
+
+main = cfg.cli_main(main)
+
+if __name__ == "__main__":
+    main()
