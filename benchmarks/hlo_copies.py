@@ -7,7 +7,8 @@ Compiles (does not run) one learning `advance` of `--iterations` iterations for 
 backend, configured as benchmarks/iteration_cost.py's learning phase, and reads XLA's optimised
 HLO: every `copy` / `copy-start` whose result is at least `--min-mb` MB, how often it runs per call (the product of
 the known trip counts of the loops around it; a branch counts as taken, so this is an upper
-bound) and the MB it moves per call; `copy_mb_per_iteration` sums those over the iterations. A
+bound) and the MB it moves per call; `copy_mb_per_iteration` is what the copies that run at least once per
+iteration move, per iteration. A
 replay-sized copy inside the per-iteration scan costs a memory sweep per iteration: this finds it
 without a profiler (session 5: the IRL iteration on an H200 was 4x slower in a multi-block call
 than in a one-block call).
@@ -127,7 +128,7 @@ def main(argv=None) -> None:
         with open(args.dump, "w") as f:
             f.write(hlo)
     copies = large_copies(hlo, int(args.min_mb * 1e6))
-    per_iteration = sum(c["mb_per_call"] for c in copies) / n
+    per_iteration = sum(c["mb_per_call"] for c in copies if c["runs_per_call"] >= n) / n  # in the iteration scan
     print(json.dumps({"benchmark": "hlo_copies", "config": args.config, "iterations": n, "seeds": args.seeds,
                       "copies": len(copies), "copy_mb_per_iteration": round(per_iteration, 2),
                       "top": copies[:args.top], "backend": jax.default_backend(),

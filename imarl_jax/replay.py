@@ -78,6 +78,7 @@ class Batch:
     mu_std: jax.Array
     reward: jax.Array     # [B, N]
     next_vtbc: jax.Array  # [B, N] V-tbc of s_{t+1} (0 if terminal, V(s_final) if truncated)
+    bootstrap_own: jax.Array  # [B] bool: newest row of a running episode: use V(s_t) for s_{t+1}
 
 
 def init(capacity: int, num_envs: int, num_agents: int, obs_dim: int, act_dim: int,
@@ -119,13 +120,19 @@ def insert(mem: ReplayMemory, obs, action, mu_mean, mu_std, reward, value, termi
     final_value_all = mem.final_value.at[slot, env_index].set(keep(final_value, mem.final_value[slot, env_index]))
     finals = mem.final_obs.shape[0]
     put = lambda array, new: jax.lax.dynamic_update_index_in_dim(array, new.astype(array.dtype), row, 0)  # noqa: E731
+    # The overwritten row's far samples leave the count; new entries are on-policy. The new flags
+    # are computed from the count (`removed < 0` is always false) so that the write depends on the
+    # read: XLA cannot order a read with no data path to the write, and copies the whole field to
+    # keep the old one alive, every iteration (benchmarks/hlo_copies.py).
+    removed = jnp.sum(mem.far[row]).astype(jnp.int32)
+    cleared = jnp.broadcast_to(removed < 0, mem.far.shape[1:])
     return mem.replace(
         obs=put(mem.obs, obs), action=put(mem.action, action),
         mu_mean=put(mem.mu_mean, mu_mean), mu_std=put(mem.mu_std, mu_std),
         pi_mean=put(mem.pi_mean, mu_mean), pi_std=put(mem.pi_std, mu_std),
         reward=put(mem.reward, reward), value=put(mem.value, value),
         vtbc=put(mem.vtbc, value), rho=put(mem.rho, jnp.ones_like(value)),
-        far=put(mem.far, jnp.zeros_like(value, bool)),
+        far=put(mem.far, cleared),
         terminated=put(mem.terminated, terminated), truncated=put(mem.truncated, truncated),
         final_slot=put(mem.final_slot, slot),
         episode_step=put(mem.episode_step, mem.next_episode_step),
@@ -133,20 +140,22 @@ def insert(mem: ReplayMemory, obs, action, mu_mean, mu_std, reward, value, termi
         final_obs=final_obs_all, final_value=final_value_all,
         final_cursor=jnp.where(truncated, (slot + 1) % finals, slot),
         cursor=(row + 1) % mem.rows, size=jnp.minimum(mem.size + 1, mem.rows),
-        # The overwritten row's far samples leave the count (new entries are on-policy).
-        far_count=mem.far_count - jnp.sum(mem.far[row]).astype(jnp.int32))
+        far_count=mem.far_count - removed)
 
 
-def _next_vtbc(mem: ReplayMemory, rows: jax.Array, envs: jax.Array) -> jax.Array:
+def _next_vtbc(mem: ReplayMemory, rows: jax.Array, envs: jax.Array) -> tuple[jax.Array, jax.Array]:
     """V-tbc of s_{t+1} for entries (rows, envs): 0 after a terminal step, V(s_final) after a
-    truncation, and the entry's own value for the newest row (its successor is not stored yet)."""
-    newest = rows == (mem.cursor - 1) % mem.rows
+    truncation; and [B] whether the entry is the newest row of a running episode, whose successor
+    is not stored yet: the update bootstraps it with its own V(s_t) from the current network
+    (`vracer.sample_losses`). Reading the cached V here instead would be a read of `mem.value`
+    with no data path to the write-back of `mem.value`, and XLA then copies the whole field on
+    every update to keep the old one alive (benchmarks/hlo_copies.py)."""
     following = mem.vtbc[(rows + 1) % mem.rows, envs]
     final = mem.final_value[mem.final_slot[rows, envs], envs]
-    own = mem.value[rows, envs]
-    value = jnp.where(newest[..., None], own, following)
-    value = jnp.where(mem.truncated[rows, envs][..., None], final, value)
-    return jnp.where(mem.terminated[rows, envs][..., None], 0.0, value)
+    terminated, truncated = mem.terminated[rows, envs], mem.truncated[rows, envs]
+    value = jnp.where(truncated[..., None], final, following)
+    own = (rows == (mem.cursor - 1) % mem.rows) & ~terminated & ~truncated
+    return jnp.where(terminated[..., None], 0.0, value), own
 
 
 def sample(mem: ReplayMemory, key: jax.Array, batch_size: int) -> Batch:
@@ -155,9 +164,10 @@ def sample(mem: ReplayMemory, key: jax.Array, batch_size: int) -> Batch:
     k_row, k_env = jax.random.split(key)
     rows = jax.random.randint(k_row, (batch_size,), 0, jnp.maximum(mem.size, 1))
     envs = jax.random.randint(k_env, (batch_size,), 0, mem.num_envs)
+    next_vtbc, bootstrap_own = _next_vtbc(mem, rows, envs)
     return Batch(rows=rows, envs=envs, obs=mem.obs[rows, envs], action=mem.action[rows, envs],
                  mu_mean=mem.mu_mean[rows, envs], mu_std=mem.mu_std[rows, envs],
-                 reward=mem.reward[rows, envs], next_vtbc=_next_vtbc(mem, rows, envs))
+                 reward=mem.reward[rows, envs], next_vtbc=next_vtbc, bootstrap_own=bootstrap_own)
 
 
 def _last_occurrence(rows: jax.Array, envs: jax.Array, num_envs: int) -> jax.Array:
@@ -173,11 +183,13 @@ def write_back(mem: ReplayMemory, batch: Batch, value, vtbc, rho, far, pi_mean, 
     unique = _last_occurrence(batch.rows, batch.envs, mem.num_envs)
     rows = jnp.where(unique, batch.rows, mem.rows)  # out of bounds: dropped
     idx = (rows, batch.envs)
-    old_far = jnp.sum(mem.far[batch.rows, batch.envs], axis=-1)
+    old_flags = mem.far[batch.rows, batch.envs]
+    old_far = jnp.sum(old_flags, axis=-1)
+    # Dropped duplicates write the old flags, so that the write depends on the read (see insert).
     delta = jnp.sum(jnp.where(unique, jnp.sum(far, axis=-1) - old_far, 0)).astype(jnp.int32)
     put = lambda array, new: array.at[idx].set(new, mode="drop")  # noqa: E731
     return mem.replace(value=put(mem.value, value), vtbc=put(mem.vtbc, vtbc), rho=put(mem.rho, rho),
-                       far=put(mem.far, far), pi_mean=put(mem.pi_mean, pi_mean), pi_std=put(mem.pi_std, pi_std),
+                       far=put(mem.far, jnp.where(unique[:, None], far, old_flags)), pi_mean=put(mem.pi_mean, pi_mean), pi_std=put(mem.pi_std, pi_std),
                        far_count=mem.far_count + delta)
 
 

@@ -79,7 +79,8 @@ def sample_losses(params, policy: Policy, batch: replay.Batch, gamma, beta, cuto
     rho = jnp.exp(jnp.clip(log_pi - log_mu, -log_rho_clip, log_rho_clip))
     rho_fixed = jax.lax.stop_gradient(rho)
     value_fixed = jax.lax.stop_gradient(value)
-    q_ret = batch.reward + gamma * batch.next_vtbc
+    next_vtbc = jnp.where(batch.bootstrap_own[:, None], value_fixed, batch.next_vtbc)
+    q_ret = batch.reward + gamma * next_vtbc
     vtbc = value_fixed + jnp.minimum(1.0, rho_fixed) * (q_ret - value_fixed)
     near = (rho_fixed > 1.0 / cutoff) & (rho_fixed < cutoff)
     value_loss = 0.5 * (vtbc - value) ** 2

@@ -81,11 +81,13 @@ def test_next_vtbc_of_samples_uses_boundaries():
     rng = np.random.default_rng(1)
     mem, log = fill(mem, 3, rng, term_at={(0, 0)}, trunc_at={(1, 1)})
     mem = replay.refresh_vtbc(mem, 0.9)
-    nv = np.asarray(replay._next_vtbc(mem, jnp.asarray([0, 0, 1, 1, 2]), jnp.asarray([0, 1, 0, 1, 0])))
+    nv, own = replay._next_vtbc(mem, jnp.asarray([0, 0, 1, 1, 2]), jnp.asarray([0, 1, 0, 1, 0]))
+    nv = np.asarray(nv)
     np.testing.assert_allclose(nv[0], 0.0)                                 # terminal
     np.testing.assert_allclose(nv[1], np.asarray(mem.vtbc[1, 1]))          # linked to the next row
     np.testing.assert_allclose(nv[3], log[1]["final_value"][1])            # truncated: V(s_final)
-    np.testing.assert_allclose(nv[4], log[2]["value"][0])                  # newest row: own value
+    # Newest row: the update bootstraps with the network's V(s_t) (vracer.sample_losses).
+    np.testing.assert_array_equal(np.asarray(own), [False, False, False, False, True])
 
 
 def test_sampling_reaches_every_row_and_environment():

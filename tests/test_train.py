@@ -2,6 +2,7 @@
 
 import json
 import os
+import re
 import subprocess
 import sys
 
@@ -52,7 +53,8 @@ def test_per_sample_losses_against_float64():
     batch = replay.Batch(rows=jnp.zeros(3, int), envs=jnp.zeros(3, int), obs=jnp.zeros((3, 1, 2)),
                          action=jnp.asarray([[[0.15]], [[0.9]], [[-1.0]]]),
                          mu_mean=jnp.asarray([[[0.12]], [[-0.5]], [[0.0]]]), mu_std=jnp.asarray([[[0.3]], [[0.2]], [[0.3]]]),
-                         reward=jnp.asarray([[1.0], [0.5], [-0.2]]), next_vtbc=jnp.asarray([[0.4], [0.0], [0.1]]))
+                         reward=jnp.asarray([[1.0], [0.5], [-0.2]]), next_vtbc=jnp.asarray([[0.4], [0.0], [0.1]]),
+                         bootstrap_own=jnp.asarray([False, False, True]))  # the last: newest row, V(s_t) = 0.2
     gamma, beta, cutoff = 0.9, 0.3, 4.0
     losses, aux = vracer.sample_losses(params, policy, batch, gamma, beta, cutoff, 7.0)
     from scipy import stats
@@ -61,7 +63,7 @@ def test_per_sample_losses_against_float64():
         lp = lambda m, s: (stats.norm.logcdf(low, m, s) if a <= low else stats.norm.logsf(high, m, s) if a >= high  # noqa: E731
                            else stats.norm.logpdf(a, m, s))
         rho = np.exp(np.clip(lp(0.1, 0.3) - lp(mu_m, mu_s), -7, 7))
-        q = float(batch.reward[i, 0]) + gamma * float(batch.next_vtbc[i, 0])
+        q = float(batch.reward[i, 0]) + gamma * (0.2 if i == 2 else float(batch.next_vtbc[i, 0]))
         vtbc = 0.2 + min(1.0, rho) * (q - 0.2)
         assert float(aux["rho"][i, 0]) == pytest.approx(rho, rel=1e-4)
         assert float(aux["vtbc"][i, 0]) == pytest.approx(vtbc, rel=1e-4)
@@ -109,6 +111,26 @@ def test_iteration_body_has_no_branches_and_rows_follow_the_iteration_index(trai
     states, _ = train.make_advance(trainer, n)(train.init_states(trainer, [0]), hp, jnp.int32(0))
     assert int(states.replay.cursor[0]) == n % rows
     assert int(states.refer.num_updates[0]) == int(trainer.updates_before(jnp.int32(n)))
+
+
+def test_no_replay_sized_copy_runs_per_iteration(trainer):
+    """SPEC 3: no per-update work proportional to replay capacity. XLA adds a copy of a whole
+    replay field when a read of it has no data path to a later write (session 6: the cached own
+    value of the newest row, 28% of a CPU learning iteration at 262,144 rows); this reads the
+    compiled program (benchmarks/hlo_copies.py) for copies of replay-shaped arrays inside the
+    iteration scan."""
+    sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmarks"))
+    import hlo_copies
+    hp = trainer.hparams()
+    state = jax.eval_shape(lambda: train.init_states(trainer, [0]))
+    n = trainer.learning_starts() + 2 * trainer.block_length
+    hlo = train.make_advance(trainer, n).lower(state, hp, jnp.int32(0)).compile().as_text()
+    rows, envs = state.replay.value.shape[1:3]
+    replay_shaped = re.compile(rf"\[(1,)?{rows},{envs}[,\]]")
+    copies = hlo_copies.large_copies(hlo, 0)
+    assert any(c["runs_per_call"] >= n for c in copies)  # the count of runs does reach the iteration scan
+    per_iteration = [c for c in copies if c["runs_per_call"] >= n and replay_shaped.search(c["shape"])]
+    assert not per_iteration, per_iteration
 
 
 def test_training_episodes_start_from_fresh_states(trainer):
