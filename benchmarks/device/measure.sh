@@ -44,7 +44,7 @@ fi
 echo "$BEST" > .best_xla_flags; echo "best flags: '$BEST' at $(( $(date +%s) - T0 )) s"
 XLA_FLAGS="$BEST" step 120 throughput.jsonl python benchmarks/train_throughput.py --cases forward_rl irl --seeds 1 --iterations 2000
 if [ -n "$MJX_FIRST" ]; then
-  step 60 mjx_env.jsonl python benchmarks/mjx_env.py --tasks hopper --sizes 1 32 1024 4096  # the default, 16 / 8
+  step 60 mjx_env.jsonl python benchmarks/mjx_env.py --tasks hopper --sizes 1 64 1024 4096  # the default, 16 / 8
   step 40 mjx_env.jsonl python benchmarks/mjx_env.py --tasks --brax --sizes 4096
   step 40 mjx_env.jsonl python benchmarks/mjx_env.py --tasks walker2d swimmer --sizes 1 4096
   step 60 throughput.jsonl python benchmarks/train_throughput.py --cases hopper_irl --seeds 1
@@ -55,7 +55,7 @@ done
 step 90 irl_variants.jsonl python benchmarks/iteration_cost.py --config configs/swarm_irl.yaml --phases learn --seeds 1 --iterations 500
 step 90 profile.jsonl python benchmarks/profile_iteration.py --config configs/swarm_irl.yaml --iterations 2000 --top 40
 if [ -z "$MJX_FIRST" ]; then
-  step 60 mjx_env.jsonl python benchmarks/mjx_env.py --tasks hopper --sizes 1 32 1024 4096  # the default, 16 / 8
+  step 60 mjx_env.jsonl python benchmarks/mjx_env.py --tasks hopper --sizes 1 64 1024 4096  # the default, 16 / 8
   step 40 mjx_env.jsonl python benchmarks/mjx_env.py --tasks --brax --sizes 4096
   step 40 mjx_env.jsonl python benchmarks/mjx_env.py --tasks walker2d swimmer --sizes 1 4096
 fi
