@@ -5,11 +5,12 @@
 
 Compiles (does not run) one learning `advance` of `--iterations` iterations for the default
 backend, configured as benchmarks/iteration_cost.py's learning phase, and reads XLA's optimised
-HLO: every `copy` / `copy-start` whose result is at least `--min-mb` MB, how often it runs per call (the product of
-the known trip counts of the loops around it; a branch counts as taken, so this is an upper
-bound) and the MB it moves per call; `copy_mb_per_iteration` is what the copies that run at least once per
-iteration move, per iteration. A
-replay-sized copy inside the per-iteration scan costs a memory sweep per iteration: this finds it
+HLO: every `copy` / `copy-start` of at least `--min-mb` MB, how often it runs per call (the
+product of the known trip counts of the loops around it; a branch counts as taken, so an upper
+bound) and the MB it moves per call. `copy_mb_per_iteration`: what the copies that run at least
+once per iteration move, per iteration; `launches_per_iteration`: device operations (on a GPU,
+kernels) per iteration, a branch counted as its larger side, block-end work amortised. A
+replay-sized copy inside the per-iteration scan costs a memory sweep per iteration; this finds it
 without a profiler (session 5: the IRL iteration on an H200 was 4x slower in a multi-block call
 than in a one-block call).
 """
@@ -51,7 +52,8 @@ def nbytes(shape_text: str) -> int:
 
 
 def parse(hlo: str):
-    """(instructions per computation, callees per computation as (kind, callee, trip count))."""
+    """(instructions per computation, callees per computation as (kind, callee, trip count, op,
+    calling instruction))."""
     instructions, callees, current = collections.defaultdict(list), collections.defaultdict(list), None
     for line in hlo.splitlines():
         m = COMPUTATION.match(line)
@@ -67,7 +69,7 @@ def parse(hlo: str):
         for kind, target in CALLEE.findall(rest):
             n = int(trips.group(1)) if trips and kind in ("body", "condition") else 1
             for t in target.strip("{}").split(","):
-                callees[current].append((kind, t.strip().lstrip("%"), n))
+                callees[current].append((kind, t.strip().lstrip("%"), n, op, name))
     return instructions, callees
 
 
@@ -77,7 +79,7 @@ def executions(callees, entry: str) -> dict[str, int]:
     runs, stack = {entry: 1}, [entry]
     while stack:
         c = stack.pop()
-        for _, target, n in callees.get(c, []):
+        for _, target, n, _, _ in callees.get(c, []):
             r = runs[c] * n
             if runs.get(target, 0) < r:
                 runs[target] = r
@@ -102,6 +104,38 @@ def large_copies(hlo: str, min_bytes: int):
                               "mb": round(size / 1e6, 2), "mb_per_call": round(n * size / 1e6, 1),
                               "shape": shape[:100]})
     return sorted(found, key=lambda r: -r["mb_per_call"])
+
+
+NOT_LAUNCHED = {"parameter", "get-tuple-element", "tuple", "constant", "bitcast", "while", "conditional", "call",
+                "after-all", "opt-barrier", "optimization-barrier", "partition-id", "replica-id"}
+
+
+def launches_per_iteration(hlo: str, iterations: int) -> float:
+    """Device operations (fusions, library calls, copies, ...) per call, divided by `iterations`:
+    a while loop counts its body times its known trip count, a conditional its largest branch.
+    On a GPU each is a kernel launch, so this is what launch latency multiplies; the block-end
+    work is included, amortised over the iterations."""
+    instructions, callees = parse(hlo)
+    entry = next((m.group(1) for line in hlo.splitlines() if line.startswith("ENTRY")
+                  for m in [COMPUTATION.match(line)] if m), None)
+    memo: dict[str, float] = {}
+
+    def launches(comp: str) -> float:
+        if comp not in memo:
+            memo[comp] = 0.0  # guards against cycles
+            own = sum(op not in NOT_LAUNCHED for _, _, op in instructions.get(comp, []))
+            loops, branches = 0.0, collections.defaultdict(list)
+            for kind, target, n, op, name in callees.get(comp, []):
+                if op == "while":
+                    loops += n * launches(target)
+                elif op == "conditional":
+                    branches[name].append(launches(target))
+                elif op == "call":
+                    loops += launches(target)
+            memo[comp] = own + loops + sum(max(v) for v in branches.values())
+        return memo[comp]
+
+    return launches(entry) / iterations if entry else float("nan")
 
 
 def main(argv=None) -> None:
@@ -131,6 +165,7 @@ def main(argv=None) -> None:
     per_iteration = sum(c["mb_per_call"] for c in copies if c["runs_per_call"] >= n) / n  # in the iteration scan
     print(json.dumps({"benchmark": "hlo_copies", "config": args.config, "iterations": n, "seeds": args.seeds,
                       "copies": len(copies), "copy_mb_per_iteration": round(per_iteration, 2),
+                      "launches_per_iteration": round(launches_per_iteration(hlo, n), 1),
                       "top": copies[:args.top], "backend": jax.default_backend(),
                       "device": getattr(jax.devices()[0], "device_kind", "cpu"), "jax": jax.__version__,
                       "xla_flags": os.environ.get("XLA_FLAGS", "")}), flush=True)
