@@ -11,10 +11,14 @@ T0=$(date +%s)
 nvidia-smi --query-gpu=name --format=csv,noheader | tee $OUT/gpu.txt
 (python -m imarl_jax.demos swarm --num 50 --min-rotation 0.8 --seed 0 --out data/swarm_milling.npz --no-progress > $OUT/demos.log 2>&1) &
 V1="--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"
-for flags in "$V1" ""; do
-  XLA_FLAGS="$flags" XLA_PYTHON_CLIENT_MEM_FRACTION=0.2 timeout 70 python benchmarks/iteration_cost.py --phases learn --seeds 4 --iterations 1000 2>&1 | tail -1 | tee -a $OUT/variants.jsonl
-done
-BEST=$(python benchmarks/device/best_flags.py)
+if [ -z "${FLAGS+set}" ]; then  # FLAGS=... skips the variants and uses those XLA flags
+  for flags in "$V1" ""; do
+    XLA_FLAGS="$flags" XLA_PYTHON_CLIENT_MEM_FRACTION=0.2 timeout 70 python benchmarks/iteration_cost.py --phases learn --seeds 4 --iterations 1000 2>&1 | tail -1 | tee -a $OUT/variants.jsonl
+  done
+  BEST=$(python benchmarks/device/best_flags.py)
+else
+  BEST=$FLAGS
+fi
 echo "$BEST" > .best_xla_flags
 echo "best flags: '$BEST' after $(( $(date +%s) - T0 )) s"; wait
 LEFT=$(( BUDGET - ($(date +%s) - T0) - 100 ))
