@@ -9,7 +9,7 @@
 #  4. the kernel profiles of the forward and IRL learning iterations, with the default flags
 #     (under command buffers the kernels run inside CUDA graphs, which the trace does not show).
 # Step 0 (hlo.jsonl after the GPU's name, the HLO in hlo.tar.gz) lists the large copies XLA put in
-# the GPU programs; MJX_FIRST=1 moves step 3 (with a Hopper IRL throughput) into step 2b. JSON
+# the GPU programs; MJX_FIRST=1 moves step 3 (with the sweep cost and a Hopper IRL throughput) before step 2b. JSON
 # lines land in $OUT/*.jsonl. Session 5 (H200): the IRL learning iteration took 1.0 ms in a
 # 2,000-iteration call but 0.23 ms in a 500-iteration one (forward RL 0.196 ms): steps 0 and 2b
 # look into that.
@@ -25,7 +25,7 @@ step() {  # step SECONDS_NEEDED OUTFILE command...: run it under the time that i
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee $OUT/hlo.jsonl
 # 0. Large copies in the compiled GPU programs (compile only; benchmarks/hlo_copies.py), HLO kept.
 mkdir -p /tmp/hlo
-for c in "swarm_irl 2000" "swarm_rl 2000"; do
+for c in ${HLO_CASES:-"swarm_irl 2000" "swarm_rl 2000"}; do
   set -- $c
   step 60 hlo.jsonl python benchmarks/hlo_copies.py --config configs/$1.yaml --iterations $2 --top 25 --dump /tmp/hlo/$1_$2.hlo
 done
@@ -43,14 +43,16 @@ else
 fi
 echo "$BEST" > .best_xla_flags; echo "best flags: '$BEST' at $(( $(date +%s) - T0 )) s"
 XLA_FLAGS="$BEST" step 120 throughput.jsonl python benchmarks/train_throughput.py --cases forward_rl irl --seeds 1 --iterations 2000
-# 2b. IRL: is the multi-block call slow without command buffers too? (with them: the throughput line)
-XLA_FLAGS="" step 90 irl_variants.jsonl python benchmarks/iteration_cost.py --config configs/swarm_irl.yaml --phases learn --seeds 1 --iterations 2000
 if [ -n "$MJX_FIRST" ]; then
   step 60 mjx_env.jsonl python benchmarks/mjx_env.py --tasks hopper --sizes 1 64 1024 4096  # the default, 16 / 8
   step 40 mjx_env.jsonl python benchmarks/mjx_env.py --tasks --brax --sizes 4096
   step 40 mjx_env.jsonl python benchmarks/mjx_env.py --tasks walker2d swimmer --sizes 1 4096
+  P=48; [ "$(nvidia-smi --query-gpu=memory.total --format=csv,noheader,nounits | head -1)" -lt 100000 ] && P=24
+  XLA_FLAGS="$BEST" XLA_PYTHON_CLIENT_MEM_FRACTION=0.9 step 120 sweep.jsonl python benchmarks/sweep_cost.py --points $P  # issue 5
   step 60 throughput.jsonl python benchmarks/train_throughput.py --cases hopper_irl --seeds 1
 fi
+# 2b. IRL: is the multi-block call slow without command buffers too? (with them: the throughput line)
+XLA_FLAGS="" step 90 irl_variants.jsonl python benchmarks/iteration_cost.py --config configs/swarm_irl.yaml --phases learn --seeds 1 --iterations 2000
 step 90 irl_variants.jsonl python benchmarks/iteration_cost.py --config configs/swarm_irl.yaml --phases learn --seeds 1 --iterations 500
 step 90 profile.jsonl python benchmarks/profile_iteration.py --config configs/swarm_irl.yaml --iterations 2000 --top 40
 if [ -z "$MJX_FIRST" ]; then

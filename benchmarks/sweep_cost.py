@@ -1,0 +1,106 @@
+"""Wall time and memory of a hyper-parameter grid, measured on one group and extrapolated: one JSON line.
+
+    python benchmarks/sweep_cost.py [--config configs/swarm_irl_sweep.yaml] [--group 0]
+                                    [--points 48] [--iterations 500] [--set k=v ...]
+
+Builds one group of the config's grid (`sweep.plan`: one program, its traced points vmapped),
+keeps its first `--points` points, and times one call of filling iterations and one of learning
+iterations (each `--iterations`, rounded to whole blocks, after a first call; for the timing,
+learning starts after three calls instead of at `replay.start_size`). Prints ms per
+iteration of the whole batch, bytes of training state per point, the device's peak memory where
+the backend reports it, and the wall time of the full grid at `train.total_steps` extrapolated
+from those two rates: per group, filling up to `replay.start_size` then learning (the reward
+updates, about 10 ms each on an H200, are not in the rate; their count is printed), times the
+number of groups, with the points of a group in programs of `--points` each. The extrapolation
+is stated as such in docs/RESULTS.md (issue 5 asks for the 144-point grid within a GPU-hour).
+"""
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+
+from imarl_jax import config as cfg  # noqa: E402
+from imarl_jax import sweep, train  # noqa: E402
+
+
+def timed(advance, state, hp, step, demos):
+    start = time.perf_counter()
+    state, _ = advance(state, hp, jnp.int32(step), demos)
+    jax.block_until_ready(state)
+    return state, time.perf_counter() - start
+
+
+def peak_bytes():
+    stats = getattr(jax.devices()[0], "memory_stats", lambda: None)()
+    return (stats or {}).get("peak_bytes_in_use")
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--config", default="configs/swarm_irl_sweep.yaml")
+    parser.add_argument("--group", type=int, default=0, help="which group (shape-changing combination)")
+    parser.add_argument("--points", type=int, default=None, help="traced points per program (default: all)")
+    parser.add_argument("--iterations", type=int, default=500)
+    parser.add_argument("--set", action="append", default=[])
+    args = parser.parse_args(argv)
+    data = cfg.read_yaml(args.config)
+    grid = sweep.grid_from_config(data.pop("sweep", None))
+    if not grid:
+        raise cfg.ConfigError(f"{args.config}: no sweep: section")
+    groups = sweep.plan(cfg.apply_overrides(data, args.set), grid)
+    if not 0 <= args.group < len(groups):
+        raise cfg.ConfigError(f"--group: {args.group} is out of range; the grid has {len(groups)} groups")
+    group = groups[args.group]
+    per_program = min(args.points or len(group.points), len(group.points))
+    points, point_configs = group.points[:per_program], group.point_configs[:per_program]
+    config = group.config
+    train.ensure_demos(config)
+    full_starts = train.make_train(config).learning_starts()  # the run's; the timing starts sooner
+    b = train.make_train(config).block_length
+    n = max(b, args.iterations // b * b)
+    e = config.train.num_envs
+    timing = cfg.from_dict(cfg.apply_overrides(cfg.to_plain(config), [f"replay.start_size={3 * n * e}"]))
+    trainer = train.make_train(timing)
+    demos = trainer.demo_data()
+    hp = train.batch_hparams([train.hparams_of(c) for c in point_configs], 1)
+    starts = trainer.learning_starts()
+    state = train.init_states(trainer, list(range(per_program)), hp)
+    state_bytes = sum(x.nbytes for x in jax.tree_util.tree_leaves(state)) // per_program
+    advance = train.make_advance(trainer, n)
+    state, compile_fill = timed(advance, state, hp, 0, demos)
+    state, fill = timed(advance, state, hp, n, demos)
+    state, _ = timed(advance, state, hp, 2 * n, demos)  # ends where learning starts (rescaling, GCL start)
+    assert starts == 3 * n
+    state, compile_learn = timed(advance, state, hp, starts, demos)  # compiled already: the first learning block
+    state, learn = timed(advance, state, hp, starts + n, demos)
+    total_iterations = math.ceil(config.train.total_steps / e)
+    fill_ms, learn_ms = 1e3 * fill / n, 1e3 * learn / n
+    program_s = (full_starts * fill_ms + (total_iterations - full_starts) * learn_ms) / 1e3
+    programs_per_group = math.ceil(len(group.points) / per_program)
+    reward_updates = total_iterations * e // config.gcl.reward_every if config.gcl.enabled else 0
+    print(json.dumps({
+        "benchmark": "sweep_cost", "config": args.config, "group": group.static, "groups": len(groups),
+        "points_in_group": len(group.points), "points_per_program": per_program, "iterations": n,
+        "fill_ms_per_iteration": round(fill_ms, 3), "learn_ms_per_iteration": round(learn_ms, 3),
+        "learn_point_updates_per_s": round(per_program * trainer.updates_per_iteration / (learn_ms / 1e3), 1),
+        "compile_and_first_call_s": round(compile_fill, 1), "first_learning_call_s": round(compile_learn, 1),
+        "state_bytes_per_point": int(state_bytes), "peak_bytes": peak_bytes(),
+        "total_steps": config.train.total_steps, "reward_updates_per_program": int(reward_updates),
+        "extrapolated_program_s": round(program_s, 1),
+        "extrapolated_grid_s": round(program_s * programs_per_group * len(groups), 1),
+        "backend": jax.default_backend(), "device": getattr(jax.devices()[0], "device_kind", "cpu"),
+        "jax": jax.__version__, "xla_flags": os.environ.get("XLA_FLAGS", "")}), flush=True)
+
+
+main = cfg.cli_main(main)
+
+if __name__ == "__main__":
+    main()
