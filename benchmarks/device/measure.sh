@@ -25,7 +25,8 @@ step() {  # step SECONDS_NEEDED OUTFILE command...: run it under the time that i
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee $OUT/hlo.jsonl
 # 0. Large copies in the compiled GPU programs (compile only; benchmarks/hlo_copies.py), HLO kept.
 mkdir -p /tmp/hlo
-for c in ${HLO_CASES:-"swarm_irl 2000" "swarm_rl 2000"}; do
+IFS=';' read -ra CASES <<< "${HLO_CASES:-swarm_irl 2000;swarm_rl 2000}"  # config iterations;...
+for c in "${CASES[@]}"; do
   set -- $c
   step 60 hlo.jsonl python benchmarks/hlo_copies.py --config configs/$1.yaml --iterations $2 --top 25 --dump /tmp/hlo/$1_$2.hlo
 done
