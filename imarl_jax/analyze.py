@@ -131,7 +131,7 @@ def analyze(run_dir: str, seed: int = 0, out: str | None = None, episodes: int =
     if swarm_env:  # the paper's milestone: running median of training-episode rotation above 0.8
         numbers["steps_to_rotation_median_0.8"] = {
             str(s): first_crossing(*episode_series(rows, s, "rotation"), 0.8) for s in seeds}
-    learned = jax.device_get(evaluate.rollout_mean_policy(trainer, params, scaler, jax.random.PRNGKey(7), episodes,
+    learned = jax.device_get(evaluate.rollout_policy(trainer, params, scaler, jax.random.PRNGKey(7), episodes,
                                                           record=True))
     numbers["evaluation"] = evaluate.summarise(learned)
     if swarm_env:

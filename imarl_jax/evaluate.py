@@ -1,6 +1,6 @@
 """Roll out a trained policy's mean action and summarise the environment return.
 
-    python -m imarl_jax.evaluate --run runs/NAME [--seed i | --all-seeds] [--episodes K]
+    python -m imarl_jax.evaluate --run runs/NAME [--seed i | --all-seeds] [--episodes K] [--sample]
                                  [--gymnasium Hopper-v4] [--set env.KEY=VALUE ...]
 
 Prints one JSON object (one per seed with --all-seeds): mean and spread of the environment return
@@ -10,6 +10,8 @@ With `--gymnasium ID` the episodes run in Gymnasium's own CPU environment instea
 referee: what was learned in MJX must hold in the standard simulator). `--set` changes the
 environment only (`env.*`): e.g. `env.solver_iterations=16` (what a cheaper MJX solver does to a
 trained policy's return) or `env.num_fish=50` on the swarm (the same policy in a larger school).
+`--sample` draws the actions from the policy, as in training, instead of taking its mean: a
+policy can rely on its noise, and the two returns then differ.
 """
 
 from __future__ import annotations
@@ -26,8 +28,10 @@ from imarl_jax import distributions
 from imarl_jax.config import cli_main
 
 
-def rollout_mean_policy(trainer, params, scaler, key: jax.Array, num_episodes: int, record: bool = False):
-    """K episodes in parallel with the policy mean; returns per-step arrays [K, T, ...]."""
+def rollout_policy(trainer, params, scaler, key: jax.Array, num_episodes: int, record: bool = False,
+                   sample: bool = False):
+    """K episodes in parallel with the policy mean (with `sample`, actions drawn from the policy);
+    returns per-step arrays [K, T, ...]."""
     env = trainer.env
 
     def episode(k):
@@ -36,8 +40,7 @@ def rollout_mean_policy(trainer, params, scaler, key: jax.Array, num_episodes: i
 
         def step(carry, kk):
             state, obs = carry
-            _, mean, _ = trainer.network.apply(params, scaler.apply(obs))
-            action = distributions.mode(trainer.policy.kind, mean, trainer.policy.low, trainer.policy.high)
+            action = _act(trainer, params, scaler, obs, jax.random.fold_in(kk, 1), sample)  # kk stays the env's
             new, new_obs, reward, terminated, truncated, info = env.step(state, action, kk)
             out = {"reward": reward, "done": jnp.any(terminated | truncated), **info}
             if record:
@@ -49,6 +52,14 @@ def rollout_mean_policy(trainer, params, scaler, key: jax.Array, num_episodes: i
         return traj
 
     return jax.jit(jax.vmap(episode))(jax.random.split(key, num_episodes))
+
+
+def _act(trainer, params, scaler, obs, key, sample: bool):
+    _, mean, std = trainer.network.apply(params, scaler.apply(obs))
+    p = trainer.policy
+    if sample:
+        return distributions.sample(p.kind, key, mean, std, p.low, p.high)
+    return distributions.mode(p.kind, mean, p.low, p.high)
 
 
 def summarise(traj: dict) -> dict:
@@ -94,17 +105,19 @@ def load_policy(run_dir: str, seed_index: int = 0, step: int | None = None, env_
 
 
 def evaluate_run(run_dir: str, seed_index: int = 0, episodes: int = 10, key: int = 12345,
-                 env_overrides: Sequence[str] = ()) -> dict:
+                 env_overrides: Sequence[str] = (), sample: bool = False) -> dict:
     trainer, params, scaler, seeds, export = load_policy(run_dir, seed_index, env_overrides=env_overrides)
-    traj = rollout_mean_policy(trainer, params, scaler, jax.random.PRNGKey(key), episodes)
-    out = {"run": run_dir, "seed": seeds[seed_index], "env_steps": int(np.asarray(export["env_steps"])[seed_index])}
+    traj = rollout_policy(trainer, params, scaler, jax.random.PRNGKey(key), episodes, sample=sample)
+    out = {"run": run_dir, "seed": seeds[seed_index], "env_steps": int(np.asarray(export["env_steps"])[seed_index]),
+           "policy": "sample" if sample else "mean"}
     if env_overrides:
         out["env_overrides"] = list(env_overrides)
     out.update(summarise(jax.device_get(traj)))
     return out
 
 
-def evaluate_in_gymnasium(run_dir: str, gym_id: str, seed_index: int = 0, episodes: int = 10, key: int = 12345) -> dict:
+def evaluate_in_gymnasium(run_dir: str, gym_id: str, seed_index: int = 0, episodes: int = 10, key: int = 12345,
+                          sample: bool = False) -> dict:
     from envs.schema import ConfigError
     from imarl_jax import referee
 
@@ -114,14 +127,13 @@ def evaluate_in_gymnasium(run_dir: str, gym_id: str, seed_index: int = 0, episod
         raise ConfigError(f"--gymnasium: {gym_id} does not match the run's environment {trainer.env.name!r}"
                           + (f" (use {expected})" if expected else " (not a MuJoCo task)"))
 
-    @jax.jit
-    def act(obs):
-        _, mean, _ = trainer.network.apply(params, scaler.apply(obs[None].astype(jnp.float32)))
-        return distributions.mode(trainer.policy.kind, mean, trainer.policy.low, trainer.policy.high)[0]
-
-    returns = referee.gymnasium_returns(lambda o: np.asarray(act(o)), gym_id, episodes, seed=key)
+    act = jax.jit(lambda obs, k: _act(trainer, params, scaler, obs[None].astype(jnp.float32), k, sample)[0])
+    base, steps = jax.random.PRNGKey(key), iter(range(1 << 62))
+    returns = referee.gymnasium_returns(lambda o: np.asarray(act(o, jax.random.fold_in(base, next(steps)))),
+                                        gym_id, episodes, seed=key)
     return {"run": run_dir, "seed": seeds[seed_index], "gymnasium": gym_id,
             "env_steps": int(np.asarray(export["env_steps"])[seed_index]), "episodes": episodes,
+            "policy": "sample" if sample else "mean",
             "return_mean": float(returns.mean()), "return_std": float(returns.std()), "returns": returns.tolist()}
 
 
@@ -134,6 +146,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--gymnasium", default=None, metavar="ID", help="referee: roll out in Gymnasium's ID (e.g. Hopper-v4)")
     parser.add_argument("--set", action="append", default=[], metavar="env.KEY=VALUE",
                         help="change the environment (MJX rollouts; e.g. env.solver_iterations=16)")
+    parser.add_argument("--sample", action="store_true", help="draw the actions from the policy instead of its mean")
     args = parser.parse_args(argv)
     if args.gymnasium and args.set:
         from envs.schema import ConfigError
@@ -141,8 +154,8 @@ def main(argv: Sequence[str] | None = None) -> None:
 
     def one(i):
         if args.gymnasium:
-            return evaluate_in_gymnasium(args.run, args.gymnasium, i, args.episodes)
-        return evaluate_run(args.run, i, args.episodes, env_overrides=args.set)
+            return evaluate_in_gymnasium(args.run, args.gymnasium, i, args.episodes, sample=args.sample)
+        return evaluate_run(args.run, i, args.episodes, env_overrides=args.set, sample=args.sample)
 
     if args.all_seeds:
         from imarl_jax import checkpoint

@@ -181,7 +181,10 @@ def test_resume_continues_exactly_and_evaluate(tmp_path):
     assert os.path.exists(tmp_path / "full" / "summary.json") and os.path.exists(tmp_path / "full" / "config.yaml")
     report = evaluate.evaluate_run(str(tmp_path / "full"), seed_index=1, episodes=3)
     assert report["seed"] == 1 and report["episodes"] == 3 and len(report["rotation"]) == 3
-    assert np.isfinite(report["return_mean"])
+    assert np.isfinite(report["return_mean"]) and report["policy"] == "mean"
+    sampled = evaluate.evaluate_run(str(tmp_path / "full"), seed_index=1, episodes=3, sample=True)
+    assert sampled["policy"] == "sample" and np.isfinite(sampled["return_mean"])
+    assert sampled["returns"] != report["returns"]  # the actions are drawn, not the mean
     # The same policy in another environment (here a larger school): only env.* may change.
     bigger = evaluate.evaluate_run(str(tmp_path / "full"), seed_index=1, episodes=1,
                                    env_overrides=["env.num_fish=7"])
