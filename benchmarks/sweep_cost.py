@@ -20,22 +20,15 @@ import json
 import math
 import os
 import sys
-import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
 
+from iteration_cost import timed  # noqa: E402
 from imarl_jax import config as cfg  # noqa: E402
 from imarl_jax import sweep, train  # noqa: E402
-
-
-def timed(advance, state, hp, step, demos):
-    start = time.perf_counter()
-    state, _ = advance(state, hp, jnp.int32(step), demos)
-    jax.block_until_ready(state)
-    return state, time.perf_counter() - start
 
 
 def peak_bytes():
