@@ -132,7 +132,7 @@ def analyze(run_dir: str, seed: int = 0, out: str | None = None, episodes: int =
         numbers["steps_to_rotation_median_0.8"] = {
             str(s): first_crossing(*episode_series(rows, s, "rotation"), 0.8) for s in seeds}
     learned = jax.device_get(evaluate.rollout_policy(trainer, params, scaler, jax.random.PRNGKey(7), episodes,
-                                                          record=True))
+                                                     record=True))
     numbers["evaluation"] = evaluate.summarise(learned)
     if swarm_env:
         from envs import swarm

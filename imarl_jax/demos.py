@@ -261,7 +261,7 @@ def record_from_run(run_dir: str, out: str, episodes: int, seed_index: int = 0, 
     from imarl_jax import evaluate
     trainer, params, scaler, seeds, export = evaluate.load_policy(run_dir, seed_index)
     traj = jax.device_get(evaluate.rollout_policy(trainer, params, scaler, jax.random.PRNGKey(key), episodes,
-                                                       record=True))
+                                                  record=True))
     done = np.asarray(traj["done"])
     alive = np.cumsum(done, axis=1) - done == 0               # steps up to and including the first done
     lengths = alive.sum(axis=1).astype(np.int32)
