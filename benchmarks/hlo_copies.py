@@ -73,6 +73,11 @@ def parse(hlo: str):
     return instructions, callees
 
 
+def entry_computation(hlo: str) -> str | None:
+    return next((m.group(1) for line in hlo.splitlines() if line.startswith("ENTRY")
+                 for m in [COMPUTATION.match(line)] if m), None)
+
+
 def executions(callees, entry: str) -> dict[str, int]:
     """How often each computation reachable from `entry` runs per call, at most: the product of
     the known trip counts of the while loops around it (a branch counts as taken)."""
@@ -91,8 +96,7 @@ def large_copies(hlo: str, min_bytes: int):
     """Copies of at least `min_bytes`, with how often they run per call and the MB moved per
     call (result size times runs), largest traffic first."""
     instructions, callees = parse(hlo)
-    entry = next((m.group(1) for line in hlo.splitlines() if line.startswith("ENTRY")
-                  for m in [COMPUTATION.match(line)] if m), None)
+    entry = entry_computation(hlo)
     runs = executions(callees, entry) if entry else {}
     found = []
     for comp, rows in instructions.items():
@@ -116,8 +120,7 @@ def launches_per_iteration(hlo: str, iterations: int) -> float:
     On a GPU each is a kernel launch, so this is what launch latency multiplies; the block-end
     work is included, amortised over the iterations."""
     instructions, callees = parse(hlo)
-    entry = next((m.group(1) for line in hlo.splitlines() if line.startswith("ENTRY")
-                  for m in [COMPUTATION.match(line)] if m), None)
+    entry = entry_computation(hlo)
     memo: dict[str, float] = {}
 
     def launches(comp: str) -> float:

@@ -189,7 +189,8 @@ def write_back(mem: ReplayMemory, batch: Batch, value, vtbc, rho, far, pi_mean, 
     delta = jnp.sum(jnp.where(unique, jnp.sum(far, axis=-1) - old_far, 0)).astype(jnp.int32)
     put = lambda array, new: array.at[idx].set(new, mode="drop")  # noqa: E731
     return mem.replace(value=put(mem.value, value), vtbc=put(mem.vtbc, vtbc), rho=put(mem.rho, rho),
-                       far=put(mem.far, jnp.where(unique[:, None], far, old_flags)), pi_mean=put(mem.pi_mean, pi_mean), pi_std=put(mem.pi_std, pi_std),
+                       far=put(mem.far, jnp.where(unique[:, None], far, old_flags)),
+                       pi_mean=put(mem.pi_mean, pi_mean), pi_std=put(mem.pi_std, pi_std),
                        far_count=mem.far_count + delta)
 
 
