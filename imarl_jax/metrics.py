@@ -66,9 +66,36 @@ class MetricsLogger:
             w.close()
 
 
+def _key(row: dict):
+    return row.get("point"), row["seed"], row["env_steps"]
+
+
 def read(run_dir: str) -> list[dict]:
+    """The rows of a run, one per (grid point, seed, env step): where a run was resumed from an
+    earlier checkpoint than its last logged interval (a killed job), the rows that the resumed
+    run wrote again replace the first ones."""
     with open(os.path.join(run_dir, "metrics.jsonl")) as f:
-        return [json.loads(line) for line in f if line.strip()]
+        rows = [json.loads(line) for line in f if line.strip()]
+    latest = {_key(r): i for i, r in enumerate(rows)}
+    return sorted((rows[i] for i in latest.values()), key=lambda r: (r["env_steps"], r.get("point") or 0, r["seed"]))
+
+
+def truncate(run_dir: str, env_steps: int) -> float:
+    """Before resuming from the checkpoint at `env_steps`: drop the rows logged after it (the
+    resumed run logs those intervals again) and return the wall time of the newest row kept, so
+    that `wall_time` goes on counting the run's training time across resumes."""
+    path = os.path.join(run_dir, "metrics.jsonl")
+    if not os.path.exists(path):
+        return 0.0
+    with open(path) as f:
+        lines = [line for line in f if line.strip()]
+    kept = [line for line in lines if json.loads(line)["env_steps"] <= env_steps]
+    if len(kept) < len(lines):
+        tmp = path + ".tmp"
+        with open(tmp, "w") as f:
+            f.writelines(kept)
+        os.replace(tmp, path)
+    return max((json.loads(line).get("wall_time") or 0.0 for line in kept), default=0.0)
 
 
 def progress_bar(total: int, initial: int, enabled: bool):

@@ -666,6 +666,7 @@ def run(config: Config, out_dir: str, num_seeds: int = 1, resume: bool = False, 
     total_iterations = math.ceil(tc.total_steps / e)
     chunk = trainer.chunk_iterations()
     done_iterations = int(np.asarray(state.env_steps)[0]) // e
+    wall_before = metrics_lib.truncate(out_dir, done_iterations * e) if resume else 0.0
     logger = metrics_lib.MetricsLogger(out_dir, seeds, tensorboard=tc.tensorboard, info_keys=trainer.info_keys,
                                        labels=labels)
     show = tc.progress if progress is None else progress
@@ -683,7 +684,7 @@ def run(config: Config, out_dir: str, num_seeds: int = 1, resume: bool = False, 
         chunk_metrics = _fetch(chunk_metrics)
         done_iterations += n
         env_steps = done_iterations * e
-        rows = logger.log(chunk_metrics, wall_time=time.time() - start_wall)
+        rows = logger.log(chunk_metrics, wall_time=wall_before + time.time() - start_wall)
         summary_rows = [{k: v for k, v in r.items() if k != "episodes_detail"} for r in rows]
         bar.update(n * e)
         bar.set_postfix(metrics_lib.postfix(rows))

@@ -1,11 +1,12 @@
 """Figure functions on tiny synthetic arrays; the running band against NumPy."""
 
+import json
 import os
 
 import matplotlib
 import numpy as np
 
-from imarl_jax import analyze, plots
+from imarl_jax import analyze, metrics, plots
 
 
 def test_running_band_against_numpy():
@@ -57,3 +58,18 @@ def test_first_crossing_of_the_running_median():
     assert analyze.first_crossing(steps, values, 0.8) == steps[200]
     assert analyze.first_crossing(steps, values, 0.95) is None
     assert analyze.first_crossing(steps[:0], values[:0], 0.8) is None
+
+
+def test_metrics_of_a_resumed_killed_run_count_each_interval_once(tmp_path):
+    """A job killed after logging past its last checkpoint, resumed: the intervals logged twice
+    count once, with the resumed run's row (files written before `truncate` existed)."""
+    rows = [{"seed": s, "env_steps": t, "episode_return": float(t + s), "wall_time": w}
+            for t, w in ((10, 1.0), (20, 2.0), (30, 3.0)) for s in (0, 1)]
+    rows += [{"seed": s, "env_steps": 30, "episode_return": -1.0, "wall_time": 0.5} for s in (0, 1)]
+    with open(tmp_path / "metrics.jsonl", "w") as f:
+        f.writelines(json.dumps(r) + "\n" for r in rows)
+    got = metrics.read(str(tmp_path))
+    assert [(r["env_steps"], r["seed"]) for r in got] == [(10, 0), (10, 1), (20, 0), (20, 1), (30, 0), (30, 1)]
+    assert [r["episode_return"] for r in got if r["env_steps"] == 30] == [-1.0, -1.0]
+    assert metrics.truncate(str(tmp_path), 20) == 2.0
+    assert [r["env_steps"] for r in metrics.read(str(tmp_path))] == [10, 10, 20, 20]

@@ -3,6 +3,7 @@
 import json
 import os
 import re
+import shutil
 import subprocess
 import sys
 
@@ -164,8 +165,11 @@ def test_vmapped_seeds_equal_single_seed_runs(trainer):
 def test_resume_continues_exactly_and_evaluate(tmp_path):
     full = tiny_config()
     train.run(full, str(tmp_path / "full"), num_seeds=2, progress=False)
-    half = tiny_config("train.total_steps=40")
+    # A job killed after logging the interval to 60 but before its checkpoint: resume from 40.
+    half = tiny_config("train.total_steps=60")
     train.run(half, str(tmp_path / "half"), num_seeds=2, progress=False)
+    shutil.rmtree(tmp_path / "half" / "checkpoints" / "60")
+    walls = {r["env_steps"]: r["wall_time"] for r in map(json.loads, open(tmp_path / "half" / "metrics.jsonl"))}
     resumed = cfg.load_config(str(tmp_path / "half" / "config.yaml"), ["train.total_steps=80"])
     train.run(resumed, str(tmp_path / "half"), num_seeds=2, resume=True, progress=False)
     _, a, seeds = checkpoint.restore(str(tmp_path / "full"))
@@ -174,7 +178,9 @@ def test_resume_continues_exactly_and_evaluate(tmp_path):
     for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     rows = [json.loads(line) for line in open(tmp_path / "half" / "metrics.jsonl")]
-    assert [r["env_steps"] for r in rows if r["seed"] == 0] == [20, 40, 60, 80]
+    assert [r["env_steps"] for r in rows if r["seed"] == 0] == [20, 40, 60, 80]  # 60 logged once, again
+    seed0 = [r["wall_time"] for r in rows if r["seed"] == 0]
+    assert seed0[1] == walls[40] and seed0[2] >= walls[40] and seed0 == sorted(seed0)  # training time goes on
     required = {"seed", "env_steps", "policy_updates", "episode_return", "beta", "off_policy_fraction",
                 "learning_rate", "wall_time", "rotation", "polarization"}
     assert required <= set(rows[0])
