@@ -8,6 +8,7 @@
 #     (default solver, 16 / 8), then Gymnasium's 100 / 50;
 #  4. the kernel profiles of the forward and IRL learning iterations, with the default flags
 #     (under command buffers the kernels run inside CUDA graphs, which the trace does not show).
+# IRL_FIRST=1 runs step 2b (the IRL iteration with and without command buffers) before step 2.
 # Step 0 (hlo.jsonl after the GPU's name, the HLO in hlo.tar.gz) lists the large copies XLA put in
 # the GPU programs; MJX_FIRST=1 moves step 3 (with the sweep cost and a Hopper IRL throughput) before step 2b. JSON
 # lines land in $OUT/*.jsonl. Session 5 (H200): the IRL learning iteration took 1.0 ms in a
@@ -43,6 +44,17 @@ else
   BEST=$FLAGS  # FLAGS=... skips step 1 and uses these XLA flags
 fi
 echo "$BEST" > .best_xla_flags; echo "best flags: '$BEST' at $(( $(date +%s) - T0 )) s"
+# 2b. IRL: is the multi-block call slow without command buffers too? One block against four, with
+# the default flags, then four blocks with the chosen flags. IRL_FIRST=1 runs it before step 2.
+irl_variants() {
+  for n in 2000 500; do
+    XLA_FLAGS="" step 90 irl_variants.jsonl python benchmarks/iteration_cost.py --config configs/swarm_irl.yaml --phases learn --seeds 1 --iterations $n
+  done
+  if [ -n "$BEST" ]; then
+    XLA_FLAGS="$BEST" step 90 irl_variants.jsonl python benchmarks/iteration_cost.py --config configs/swarm_irl.yaml --phases learn --seeds 1 --iterations 2000
+  fi
+}
+if [ -n "$IRL_FIRST" ]; then irl_variants; fi
 XLA_FLAGS="$BEST" step 120 throughput.jsonl python benchmarks/train_throughput.py --cases forward_rl irl --seeds 1 --iterations 2000
 if [ -n "$MJX_FIRST" ]; then
   step 60 mjx_env.jsonl python benchmarks/mjx_env.py --tasks hopper --sizes 1 64 1024 4096  # the default, 16 / 8
@@ -52,9 +64,7 @@ if [ -n "$MJX_FIRST" ]; then
   XLA_FLAGS="$BEST" XLA_PYTHON_CLIENT_MEM_FRACTION=0.9 step 120 sweep.jsonl python benchmarks/sweep_cost.py --points $P  # issue 5
   step 60 throughput.jsonl python benchmarks/train_throughput.py --cases hopper_irl --seeds 1
 fi
-# 2b. IRL: is the multi-block call slow without command buffers too? (with them: the throughput line)
-XLA_FLAGS="" step 90 irl_variants.jsonl python benchmarks/iteration_cost.py --config configs/swarm_irl.yaml --phases learn --seeds 1 --iterations 2000
-step 90 irl_variants.jsonl python benchmarks/iteration_cost.py --config configs/swarm_irl.yaml --phases learn --seeds 1 --iterations 500
+if [ -z "$IRL_FIRST" ]; then irl_variants; fi
 step 90 profile.jsonl python benchmarks/profile_iteration.py --config configs/swarm_irl.yaml --iterations 2000 --top 40
 if [ -z "$MJX_FIRST" ]; then
   step 60 mjx_env.jsonl python benchmarks/mjx_env.py --tasks hopper --sizes 1 64 1024 4096  # the default, 16 / 8
