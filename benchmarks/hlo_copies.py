@@ -7,7 +7,8 @@ Compiles (does not run) one learning `advance` of `--iterations` iterations for 
 backend, configured as benchmarks/iteration_cost.py's learning phase, and reads XLA's optimised
 HLO: every `copy` / `copy-start` of at least `--min-mb` MB, how often it runs per call (the
 product of the known trip counts of the loops around it; a branch counts as taken, so an upper
-bound) and the MB it moves per call. `copy_mb_per_iteration`: what the copies that run at least
+bound; a loop whose trip count XLA does not know, such as the chunk's block loops, counts
+the chunk's number of blocks) and the MB it moves per call. `copy_mb_per_iteration`: what the copies that run at least
 once per iteration move, per iteration; `launches_per_iteration`: device operations (on a GPU,
 kernels) per iteration, a branch counted as its larger side, block-end work amortised. A
 replay-sized copy inside the per-iteration scan costs a memory sweep per iteration; this finds it
@@ -51,9 +52,9 @@ def nbytes(shape_text: str) -> int:
     return total
 
 
-def parse(hlo: str):
+def parse(hlo: str, unknown_trips: int = 1):
     """(instructions per computation, callees per computation as (kind, callee, trip count, op,
-    calling instruction))."""
+    calling instruction)); a loop without a known trip count counts `unknown_trips` trips."""
     instructions, callees, current = collections.defaultdict(list), collections.defaultdict(list), None
     for line in hlo.splitlines():
         m = COMPUTATION.match(line)
@@ -67,7 +68,7 @@ def parse(hlo: str):
         instructions[current].append((name, shape, op))
         trips = TRIPS.search(rest)
         for kind, target in CALLEE.findall(rest):
-            n = int(trips.group(1)) if trips and kind in ("body", "condition") else 1
+            n = (int(trips.group(1)) if trips else unknown_trips) if kind in ("body", "condition") else 1
             for t in target.strip("{}").split(","):
                 callees[current].append((kind, t.strip().lstrip("%"), n, op, name))
     return instructions, callees
@@ -92,10 +93,10 @@ def executions(callees, entry: str) -> dict[str, int]:
     return runs
 
 
-def large_copies(hlo: str, min_bytes: int):
+def large_copies(hlo: str, min_bytes: int, unknown_trips: int = 1):
     """Copies of at least `min_bytes`, with how often they run per call and the MB moved per
     call (result size times runs), largest traffic first."""
-    instructions, callees = parse(hlo)
+    instructions, callees = parse(hlo, unknown_trips)
     entry = entry_computation(hlo)
     runs = executions(callees, entry) if entry else {}
     found = []
@@ -114,12 +115,12 @@ NOT_LAUNCHED = {"parameter", "get-tuple-element", "tuple", "constant", "bitcast"
                 "after-all", "opt-barrier", "optimization-barrier", "partition-id", "replica-id"}
 
 
-def launches_per_iteration(hlo: str, iterations: int) -> float:
+def launches_per_iteration(hlo: str, iterations: int, unknown_trips: int = 1) -> float:
     """Device operations (fusions, library calls, copies, ...) per call, divided by `iterations`:
     a while loop counts its body times its known trip count, a conditional its largest branch.
     On a GPU each is a kernel launch, so this is what launch latency multiplies; the block-end
     work is included, amortised over the iterations."""
-    instructions, callees = parse(hlo)
+    instructions, callees = parse(hlo, unknown_trips)
     entry = entry_computation(hlo)
     memo: dict[str, float] = {}
 
@@ -164,11 +165,13 @@ def main(argv=None) -> None:
     if args.dump:
         with open(args.dump, "w") as f:
             f.write(hlo)
-    copies = large_copies(hlo, int(args.min_mb * 1e6))
+    # The chunk's block loops have traced bounds (filling blocks, then learning ones): at most
+    # n / b trips each.
+    copies = large_copies(hlo, int(args.min_mb * 1e6), unknown_trips=n // b)
     per_iteration = sum(c["mb_per_call"] for c in copies if c["runs_per_call"] >= n) / n  # in the iteration scan
     print(json.dumps({"benchmark": "hlo_copies", "config": args.config, "iterations": n, "seeds": args.seeds,
                       "copies": len(copies), "copy_mb_per_iteration": round(per_iteration, 2),
-                      "launches_per_iteration": round(launches_per_iteration(hlo, n), 1),
+                      "launches_per_iteration": round(launches_per_iteration(hlo, n, unknown_trips=n // b), 1),
                       "top": copies[:args.top], "backend": jax.default_backend(),
                       "device": getattr(jax.devices()[0], "device_kind", "cpu"), "jax": jax.__version__,
                       "xla_flags": os.environ.get("XLA_FLAGS", "")}), flush=True)

@@ -239,8 +239,9 @@ class Trainer:
 
     # -- one iteration
     def iteration(self, state: TrainState, hp: HParams, step: jax.Array, learning: bool = False) -> TrainState:
-        """Act in every environment (automatic reset), store the time step and, in a learning
-        block, run the policy updates. `step` is the iteration index (unbatched)."""
+        """Act in every environment (automatic reset), store the time step and, with `learning`,
+        run the policy updates once replay is ready (from `learning_starts()` on). `step` is the
+        iteration index (unbatched)."""
         env = self.env
         e = self.config.train.num_envs
         key, k_act, k_env, k_reset, k_update = jax.random.split(state.key, 5)
@@ -272,13 +273,15 @@ class Trainer:
         # from fusing the insert above into the minibatch gathers. Fused, a gather recomputes the
         # insert from the old buffer, so XLA copies whole replay fields every iteration (CPU,
         # 262,144 rows: 41 ms per iteration, 16-22 ms with the boundary; optimization_barrier did
-        # not stop the fusion). The predicate is always true: the identity side, whose copies
-        # are the problem described above, never runs.
-        return jax.lax.cond(step >= 0, lambda s: self._learn(s, hp, k_update), lambda s: s, state)
+        # not stop the fusion). The same cond skips the updates while replay fills: one block
+        # program for both phases, so no cond on the block level, whose branches made XLA copy
+        # all of replay on every block (CPU HLO: 1.3 GB per block at 262,144 rows).
+        return jax.lax.cond(step >= self.learning_starts(), lambda s: self._learn(s, hp, k_update), lambda s: s,
+                            state)
 
-    def _block(self, state: TrainState, hp: HParams, start: jax.Array, length: int, learning: bool) -> TrainState:
+    def _block(self, state: TrainState, hp: HParams, start: jax.Array, length: int) -> TrainState:
         def body(s, i):
-            return self.iteration(s, hp, start + i, learning), None
+            return self.iteration(s, hp, start + i, learning=True), None
         return jax.lax.scan(body, state, jnp.arange(length, dtype=jnp.int32))[0]
 
     def _block_end(self, state: TrainState, hp: HParams, end: jax.Array, length: int, demos) -> TrainState:
@@ -383,11 +386,17 @@ class Trainer:
     def _refresh_rewards(self, state: TrainState, hp: HParams) -> TrainState:
         """Every replay reward (all entries, all agents) from the current reward network, then the
         V-tbc targets from them: O(capacity), once per reward update."""
-        params = state.gcl.params
-        rows = min(self.config.gcl.refresh_chunk, state.replay.rows)
-        rewards = jax.lax.map(lambda x: self.reward_fn(params, *x), (state.replay.obs, state.replay.action),
-                              batch_size=rows)
-        mem = replay.set_rewards(state.replay, rewards)
+        params, mem = state.gcl.params, state.replay
+        rows = min(self.config.gcl.refresh_chunk, mem.rows)
+
+        # Chunks read by dynamic slices and written in place: `lax.map(batch_size=...)` reshaped
+        # the whole observation field into chunks, a copy of it (CPU HLO: 0.9 GB per update).
+        def chunk(i, reward):
+            start = jnp.minimum(i * rows, mem.rows - rows)  # the last chunk overlaps (same values)
+            take = lambda x: jax.lax.dynamic_slice_in_dim(x, start, rows)  # noqa: E731
+            return jax.lax.dynamic_update_slice_in_dim(reward, self.reward_fn(params, take(mem.obs),
+                                                                               take(mem.action)), start, 0)
+        mem = replay.set_rewards(mem, jax.lax.fori_loop(0, -(-mem.rows // rows), chunk, mem.reward))
         mem = replay.refresh_final_values(mem, self._value_fn(state.policy_params))
         return state.replace(replay=replay.refresh_vtbc(mem, hp.vracer.gamma))
 
@@ -435,21 +444,16 @@ class Trainer:
             raise ValueError("a GCL trainer needs the demonstrations: advance(..., demos=trainer.demo_data())")
 
         per_seed = lambda f: jax.vmap(f, in_axes=(0, hp_axis))  # noqa: E731
-        starts = self.learning_starts()
 
         def block(states, start, length):
-            run = lambda learning: per_seed(lambda s, h: self._block(s, h, start, length, learning))  # noqa: E731
-            states = jax.lax.cond(start >= starts, run(True), run(False), states, hp)
+            states = per_seed(lambda s, h: self._block(s, h, start, length))(states, hp)
             return per_seed(lambda s, h: self._block_end(s, h, start + length, length, demos))(states, hp)
 
         b = self.block_length
         blocks, tail = divmod(num_iterations, b)
         step = jnp.asarray(step, jnp.int32)
         if blocks:
-            def body(carry, _):
-                states, start = carry
-                return (block(states, start, b), start + b), None
-            states = jax.lax.scan(body, (states, step), None, length=blocks)[0][0]
+            states = jax.lax.fori_loop(0, blocks, lambda i, s: block(s, step + i * b, b), states)
         if tail:  # only the last chunk of a run that is not a whole number of blocks
             states = block(states, step + blocks * b, tail)
         summary = jax.vmap(self.summarise)(states)

@@ -132,6 +132,12 @@ def test_no_replay_sized_copy_runs_per_iteration(trainer):
     assert any(c["runs_per_call"] >= n for c in copies)  # the count of runs does reach the iteration scan
     per_iteration = [c for c in copies if c["runs_per_call"] >= n and replay_shaped.search(c["shape"])]
     assert not per_iteration, per_iteration
+    # Nor a copy of the stored observations once per block (session 7: a cond that chose between
+    # a filling and a learning block copied all of replay on every block).
+    blocks = n // trainer.block_length
+    obs_shaped = re.compile(rf"\[(1,)?{rows},{envs},{state.replay.obs.shape[3]},{state.replay.obs.shape[4]}\]")
+    per_block = [c for c in copies if c["runs_per_call"] >= blocks and obs_shaped.search(c["shape"])]
+    assert not per_block, per_block
 
 
 def test_training_episodes_start_from_fresh_states(trainer):
