@@ -7,8 +7,7 @@ Compiles (does not run) one learning `advance` of `--iterations` iterations for 
 backend, configured as benchmarks/iteration_cost.py's learning phase, and reads XLA's optimised
 HLO: every `copy` / `copy-start` of at least `--min-mb` MB, how often it runs per call (the
 product of the known trip counts of the loops around it; a branch counts as taken, so an upper
-bound; a loop whose trip count XLA does not know, such as the chunk's block loops, counts
-the chunk's number of blocks) and the MB it moves per call. `copy_mb_per_iteration`: what the copies that run at least
+bound; a loop whose trip count XLA does not know counts the chunk's number of blocks) and the MB it moves per call. `copy_mb_per_iteration`: what the copies that run at least
 once per iteration move, per iteration; `launches_per_iteration`: device operations (on a GPU,
 kernels) per iteration, a branch counted as its larger side, block-end work amortised. A
 replay-sized copy inside the per-iteration scan costs a memory sweep per iteration; this finds it
@@ -165,8 +164,8 @@ def main(argv=None) -> None:
     if args.dump:
         with open(args.dump, "w") as f:
             f.write(hlo)
-    # The chunk's block loops have traced bounds (filling blocks, then learning ones): at most
-    # n / b trips each.
+    # A loop whose trip count XLA does not know counts as the chunk's blocks (an upper bound for
+    # any loop at block level; the block loop itself has a known count).
     copies = large_copies(hlo, int(args.min_mb * 1e6), unknown_trips=n // b)
     per_iteration = sum(c["mb_per_call"] for c in copies if c["runs_per_call"] >= n) / n  # in the iteration scan
     print(json.dumps({"benchmark": "hlo_copies", "config": args.config, "iterations": n, "seeds": args.seeds,
