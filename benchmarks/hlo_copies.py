@@ -7,8 +7,9 @@ Compiles (does not run) one learning `advance` of `--iterations` iterations for 
 backend, configured as benchmarks/iteration_cost.py's learning phase, and reads XLA's optimised
 HLO: every `copy` / `copy-start` of at least `--min-mb` MB, how often it runs per call (the
 product of the known trip counts of the loops around it; a branch counts as taken, so an upper
-bound; a loop whose trip count XLA does not know counts the chunk's number of blocks) and the MB it moves per call. `copy_mb_per_iteration`: what the copies that run at least
-once per iteration move, per iteration; `launches_per_iteration`: device operations (on a GPU,
+bound; a loop whose trip count XLA does not know counts the chunk's number of blocks) and the MB
+it moves per call. `copy_mb_per_iteration`: what the copies that run at least once per iteration
+move, per iteration; `launches_per_iteration`: device operations (on a GPU,
 kernels) per iteration, a branch counted as its larger side, block-end work amortised. A
 replay-sized copy inside the per-iteration scan costs a memory sweep per iteration; this finds it
 without a profiler (session 5: the IRL iteration on an H200 was 4x slower in a multi-block call
