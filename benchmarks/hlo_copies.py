@@ -30,7 +30,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 from imarl_jax import config as cfg  # noqa: E402
-from imarl_jax import train  # noqa: E402
+from imarl_jax import runner, train  # noqa: E402
 
 BYTES = {"f64": 8, "s64": 8, "u64": 8, "f32": 4, "s32": 4, "u32": 4, "bf16": 2, "f16": 2, "s16": 2,
          "u16": 2, "s8": 1, "u8": 1, "pred": 1}
@@ -153,7 +153,7 @@ def main(argv=None) -> None:
     parser.add_argument("--dump", help="also write the optimised HLO text to this file")
     args = parser.parse_args(argv)
     config = cfg.load_config(args.config, ["replay.start_size=1000"] + args.set)  # as iteration_cost's learn phase
-    train.ensure_demos(config)
+    runner.ensure_demos(config)
     trainer = train.make_train(config)
     hp, demos = trainer.hparams(), trainer.demo_data()
     b = trainer.block_length

@@ -22,7 +22,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 from imarl_jax import config as cfg  # noqa: E402
-from imarl_jax import train  # noqa: E402
+from imarl_jax import runner, train  # noqa: E402
 
 
 def timed(advance, state, hp, step, demos):
@@ -38,7 +38,7 @@ def prepare(config_path: str, overrides: list[str], seeds: int, iterations: int,
     start size of 1000. Returns (config, trainer, hp, demos, state, first iteration, n, advance)."""
     extra = ["replay.start_size=1000"] if phase == "learn" else []
     config = cfg.load_config(config_path, extra + overrides)
-    train.ensure_demos(config)
+    runner.ensure_demos(config)
     trainer = train.make_train(config)
     hp, demos = trainer.hparams(), trainer.demo_data()
     b = trainer.block_length

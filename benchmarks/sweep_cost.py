@@ -28,7 +28,7 @@ import jax  # noqa: E402
 
 from iteration_cost import timed  # noqa: E402
 from imarl_jax import config as cfg  # noqa: E402
-from imarl_jax import sweep, train  # noqa: E402
+from imarl_jax import runner, sweep, train  # noqa: E402
 
 
 def peak_bytes():
@@ -53,9 +53,9 @@ def main(argv=None) -> None:
         raise cfg.ConfigError(f"--group: {args.group} is out of range; the grid has {len(groups)} groups")
     group = groups[args.group]
     per_program = min(args.points or len(group.points), len(group.points))
-    points, point_configs = group.points[:per_program], group.point_configs[:per_program]
+    point_configs = group.point_configs[:per_program]
     config = group.config
-    train.ensure_demos(config)
+    runner.ensure_demos(config)
     full_starts = train.make_train(config).learning_starts()  # the run's; the timing starts sooner
     b = train.make_train(config).block_length
     n = max(b, args.iterations // b * b)

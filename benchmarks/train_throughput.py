@@ -26,7 +26,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import jax  # noqa: E402
 
 from imarl_jax import config as cfg  # noqa: E402
-from imarl_jax import train  # noqa: E402
+from imarl_jax import runner, train  # noqa: E402
 
 
 def state_bytes(state) -> int:
@@ -94,7 +94,7 @@ def main(argv=None) -> None:
     args = parser.parse_args(argv)
     for case in args.cases:
         config = cfg.load_config(CONFIGS[case], ["replay.start_size=2048", *args.set])
-        train.ensure_demos(config)
+        runner.ensure_demos(config)
         for s in args.seeds:
             print(json.dumps(measure(config, s, args.iterations, case)), flush=True)
 

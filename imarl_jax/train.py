@@ -26,7 +26,6 @@ import json
 import math
 import os
 import sys
-import time
 from typing import Any, Sequence
 
 import jax
@@ -35,8 +34,7 @@ import numpy as np
 from flax import struct
 
 from imarl_jax import distributions, gcl, networks, replay, vracer
-from imarl_jax.config import (DEFAULT_CONFIG, Config, apply_overrides, cli_main, from_dict, load_config,
-                              save_config, to_plain)
+from imarl_jax.config import DEFAULT_CONFIG, Config, cli_main, load_config
 
 
 @struct.dataclass
@@ -84,8 +82,6 @@ class HParams:
     """Every traced hyper-parameter of a run (a sweep over these is a vmap)."""
     vracer: vracer.HParams
     gcl: gcl.HParams
-
-
 
 
 @struct.dataclass
@@ -196,14 +192,14 @@ class Trainer:
         return distributions.log_prob(self.policy.kind, action, mean, std, self.policy.low, self.policy.high)
 
     # -- schedule. Every seed runs in lockstep, so when to learn is a function of the iteration
-    # index alone. A chunk is a scan over blocks of `block_length` iterations; inside a block each
+    # index alone. A chunk is a loop over blocks of `block_length` iterations; inside a block each
     # iteration only acts, stores and updates (O(minibatch)). The O(capacity) steps (fitting the
     # rescaling, V-tbc refreshes, reward updates) run between blocks, under `lax.cond`s whose
     # predicates come from the unbatched iteration index, so they stay real branches under the
-    # seed vmap. Keeping every cond out of the per-iteration body matters: a cond that carries the
-    # replay makes XLA copy replay fields through its untaken branch on every trip (measured on
-    # the CPU: 27 ms of a 29 ms iteration at 262,144 rows), and on a GPU each cond also waits for
-    # its predicate on the host.
+    # seed vmap (a batched predicate turns a cond into a select that runs both branches). The one
+    # cond inside the iteration carries replay through the updates only; a cond that carried replay
+    # around an O(capacity) branch made XLA copy replay fields through it on every trip (CPU:
+    # 27 ms of a 29 ms iteration at 262,144 rows), and on a GPU each cond waits for its predicate.
     @property
     def refresh_iterations(self) -> int:
         """Iterations between V-tbc refreshes: `replay.refresh_every` policy updates, in whole iterations."""
@@ -551,172 +547,8 @@ def make_advance(trainer: Trainer, num_iterations: int):
                    donate_argnums=(0,))
 
 
-def ensure_demos(config: Config, echo=print) -> None:
-    """Generate the configured swarm demonstrations if the file does not exist yet."""
-    g = config.gcl
-    if not g.enabled or os.path.exists(g.demos):
-        return
-    from envs.schema import ConfigError
-    from imarl_jax import demos as demos_lib
-    if config.env.name != "swarm":
-        raise ConfigError(f"gcl.demos: {g.demos} not found; record it first with "
-                          f"python -m imarl_jax.demos from-run --run RUN --out {g.demos}")
-    options = {k: v for k, v in dataclasses.asdict(config.env.params).items()}
-    echo(f"generating {g.demo_episodes} demonstrations (rotation > {g.demo_min_rotation}) into {g.demos}")
-    demos_lib.make_swarm_demos(g.demos, num=g.demo_episodes, min_rotation=g.demo_min_rotation, seed=g.demo_seed,
-                               env_options=options, progress=config.train.progress)
-
-
-def _finite(tree) -> bool:
-    leaves = [x for x in jax.tree_util.tree_leaves(tree) if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating)]
-    return all(bool(jnp.all(jnp.isfinite(x))) for x in leaves)
-
-
-class NonFiniteError(RuntimeError):
-    pass
-
-
-def _fetch(tree):
-    """Host copy of per-element metrics, gathered from every host in a multi-host run."""
-    if jax.process_count() > 1:
-        from jax.experimental import multihost_utils
-        return multihost_utils.process_allgather(tree, tiled=True)
-    return jax.device_get(tree)
-
-
-def _non_finite(state: TrainState, rows: list[dict]) -> str | None:
-    """What went non-finite, if anything: checked between chunks, before a checkpoint is written."""
-    if not _finite(state.policy_params) or not all(np.isfinite(r["loss"]) for r in rows if r["loss"] is not None):
-        return "policy"
-    if state.gcl is not None and not _finite(state.gcl.params):
-        return "reward network"
-    return None
-
-
 def hparams_of(config: Config) -> HParams:
     return HParams(vracer=vracer.HParams.from_config(config.vracer), gcl=gcl.HParams.from_config(config.gcl))
-
-
-def shard(tree, mesh):
-    """Place every leaf's leading (seed x grid point) axis across the mesh's devices."""
-    from jax.sharding import NamedSharding, PartitionSpec
-    return jax.device_put(tree, NamedSharding(mesh, PartitionSpec("batch")))
-
-
-def device_mesh(batch: int, echo=print):
-    """A 1-D mesh over every visible device (all hosts) when the batch divides evenly, else None."""
-    devices = jax.devices()
-    if len(devices) == 1:
-        return None
-    if batch % len(devices):
-        echo(f"note: {batch} seeds x grid points do not divide over {len(devices)} devices; using one device")
-        return None
-    return jax.sharding.Mesh(np.asarray(devices), ("batch",))
-
-
-def run(config: Config, out_dir: str, num_seeds: int = 1, resume: bool = False, progress: bool | None = None,
-        echo=print, time_limit_s: float | None = None, points: list[dict] | None = None,
-        point_configs: list[Config] | None = None) -> dict:
-    """Train (or resume) a run directory; returns the summary dict that is also written to disk.
-
-    With `time_limit_s` the run stops after the first chunk that ends past the limit, with a
-    checkpoint, so that `--resume` continues it (jobs with a wall-clock allowance). `points` and
-    their `point_configs` (from `sweep.plan`) make a grid of traced hyper-parameters: the batch
-    axis is then grid point x seed (point-major) and every metric row carries its point. The batch
-    axis is sharded over all visible devices when it divides evenly."""
-    from imarl_jax import checkpoint, metrics as metrics_lib
-
-    ensure_demos(config, echo)
-    trainer = make_train(config)
-    demos = trainer.demo_data()
-    tc = config.train
-    e = tc.num_envs
-    os.makedirs(out_dir, exist_ok=True)
-    grid_path = os.path.join(out_dir, "grid.json")
-    if resume and os.path.exists(grid_path):
-        with open(grid_path) as f:
-            points = json.load(f)["points"]
-        from imarl_jax import sweep
-        point_configs = [from_dict(apply_overrides(to_plain(config), [sweep.override(k, v) for k, v in p.items()]))
-                         for p in points]
-    points = points or [{}]
-    point_configs = point_configs or [config]
-    base_seeds = seeds_of(config, num_seeds)
-    if resume:
-        with open(os.path.join(out_dir, "seeds.json")) as f:
-            base_seeds = json.load(f)
-        if os.path.exists(grid_path):
-            with open(grid_path) as f:
-                base_seeds = json.load(f)["seeds"]
-    element_seeds = [s for _ in points for s in base_seeds]
-    hp = batch_hparams([hparams_of(c) for c in point_configs], len(base_seeds))
-    mesh = device_mesh(len(element_seeds), echo)
-    if resume:
-        _, state, _ = checkpoint.restore(out_dir, trainer=trainer)
-        save_config(config, os.path.join(out_dir, "config.yaml"))  # e.g. a raised train.total_steps
-    else:
-        save_config(config, os.path.join(out_dir, "config.yaml"))
-        with open(os.path.join(out_dir, "seeds.json"), "w") as f:
-            json.dump(element_seeds, f)
-        if points != [{}]:
-            with open(grid_path, "w") as f:
-                json.dump({"points": points, "seeds": base_seeds}, f, indent=1)
-        state = init_states(trainer, element_seeds, hp)
-    if mesh is not None:
-        state, hp = shard(state, mesh), shard(hp, mesh)
-    seeds = element_seeds
-    labels = [{"point": i // len(base_seeds), "grid": points[i // len(base_seeds)]} if points != [{}] else {}
-              for i in range(len(element_seeds))]
-    total_iterations = math.ceil(tc.total_steps / e)
-    chunk = trainer.chunk_iterations()
-    done_iterations = int(np.asarray(state.env_steps)[0]) // e
-    wall_before = metrics_lib.truncate(out_dir, done_iterations * e) if resume else 0.0
-    logger = metrics_lib.MetricsLogger(out_dir, seeds, tensorboard=tc.tensorboard, info_keys=trainer.info_keys,
-                                       labels=labels)
-    show = tc.progress if progress is None else progress
-    bar = metrics_lib.progress_bar(tc.total_steps, done_iterations * e, show)
-    advances: dict[int, Any] = {}
-    start_wall = time.time()
-    last_checkpoint = done_iterations * e
-    last_good = checkpoint.latest_step(out_dir)
-    summary_rows: list[dict] = []
-    while done_iterations < total_iterations:
-        n = min(chunk, total_iterations - done_iterations)
-        if n not in advances:
-            advances[n] = make_advance(trainer, n)
-        state, chunk_metrics = advances[n](state, hp, jnp.int32(done_iterations), demos)
-        chunk_metrics = _fetch(chunk_metrics)
-        done_iterations += n
-        env_steps = done_iterations * e
-        rows = logger.log(chunk_metrics, wall_time=wall_before + time.time() - start_wall)
-        summary_rows = [{k: v for k, v in r.items() if k != "episodes_detail"} for r in rows]
-        bar.update(n * e)
-        bar.set_postfix(metrics_lib.postfix(rows))
-        bad = _non_finite(state, rows)
-        if bad:
-            bar.close()
-            logger.close()
-            where = f"checkpoint at step {last_good}" if last_good is not None else "no checkpoint yet"
-            raise NonFiniteError(f"NaN or infinity in the {bad} at env step {env_steps}; training stopped; "
-                                 f"last good {where} in {os.path.join(out_dir, 'checkpoints')}")
-        out_of_time = time_limit_s is not None and time.time() - start_wall > time_limit_s
-        if (env_steps - last_checkpoint >= tc.checkpoint_every or done_iterations >= total_iterations
-                or out_of_time):
-            checkpoint.save(out_dir, state, env_steps, keep=tc.keep_checkpoints)
-            checkpoint.save_export(out_dir, state, env_steps, seeds)
-            last_checkpoint, last_good = env_steps, env_steps
-        if out_of_time:
-            break
-    bar.close()
-    logger.close()
-    summary = {"run_dir": out_dir, "seeds": seeds, "env_steps": int(done_iterations * e),
-               "finished": done_iterations >= total_iterations,
-               "wall_time_s": time.time() - start_wall, "backend": jax.default_backend(),
-               "device": getattr(jax.devices()[0], "device_kind", "cpu"),
-               "final": summary_rows, "checkpoint": checkpoint.latest_step(out_dir)}
-    with open(os.path.join(out_dir, "summary.json"), "w") as f:
-        json.dump(summary, f, indent=1)
-    return summary
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -735,12 +567,15 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
     from envs.schema import ConfigError
+    from imarl_jax import runner  # the host loop; it imports this module
     if args.distributed:
         jax.distributed.initialize()  # coordinator and process ids from the environment (SLURM, ...)
     from imarl_jax.config import read_yaml
     in_file = not args.resume and "sweep" in read_yaml(args.config or DEFAULT_CONFIG)
     if args.sweep or in_file or (args.resume and os.path.exists(os.path.join(args.resume, "sweep.json"))):
-        return _sweep_main(args)
+        print(json.dumps(runner.run_sweep(args.config, args.set, args.sweep, args.seeds, args.out, args.resume,
+                                          False if args.no_progress else None, args.time_limit)))
+        return
     if args.seeds < 1:
         raise ConfigError(f"--seeds: {args.seeds} is out of range; must be >= 1")
     if args.time_limit is not None and args.time_limit <= 0:
@@ -753,9 +588,9 @@ def main(argv: Sequence[str] | None = None) -> None:
         name = os.path.splitext(os.path.basename(args.config or "quickstart.yaml"))[0]
         out = args.out or os.path.join("runs", name)
     try:
-        summary = run(config, out, num_seeds=args.seeds, resume=bool(args.resume),
+        summary = runner.run(config, out, num_seeds=args.seeds, resume=bool(args.resume),
                       progress=False if args.no_progress else None, time_limit_s=args.time_limit)
-    except NonFiniteError as err:
+    except runner.NonFiniteError as err:
         print(f"error: {err}", file=sys.stderr)
         raise SystemExit(1) from None
     last = summary["final"]
@@ -769,44 +604,9 @@ def main(argv: Sequence[str] | None = None) -> None:
                       "wall_time_s": round(summary["wall_time_s"], 1), **reached}))
 
 
-def _sweep_main(args) -> None:
-    """Each group of the grid is one program, run (or resumed) in its own sub-directory."""
-    from imarl_jax import sweep
-    from imarl_jax.config import read_yaml
-    if args.resume:
-        out = args.resume
-        with open(os.path.join(out, "sweep.json")) as f:
-            saved = json.load(f)
-        data = apply_overrides(read_yaml(os.path.join(out, "base_config.yaml")), args.set)
-        grid = saved["grid"]
-    else:
-        data = read_yaml(args.config or DEFAULT_CONFIG)
-        grid = sweep.grid_from_config(data.pop("sweep", None))
-        for key, values in sweep.parse_sweeps(args.sweep).items():
-            grid[key] = values  # the command line wins over the file
-        data = apply_overrides(data, args.set)
-        name = os.path.splitext(os.path.basename(args.config or "quickstart.yaml"))[0]
-        out = args.out or os.path.join("runs", name + "_sweep")
-    groups = sweep.plan(data, grid)  # validates every grid point before anything compiles
-    if not args.resume:
-        sweep.save_plan(out, groups, grid)
-        save_config(from_dict(data), os.path.join(out, "base_config.yaml"))
-    results = []
-    for g in groups:
-        group_dir = os.path.join(out, g.name)
-        resume = bool(args.resume) and os.path.exists(os.path.join(group_dir, "checkpoints"))
-        print(f"group {g.name}: {g.static or 'no static values'}, {len(g.points)} traced points x {args.seeds} seeds",
-              file=sys.stderr)
-        summary = run(g.config, group_dir, num_seeds=args.seeds, resume=resume,
-                      progress=False if args.no_progress else None, time_limit_s=args.time_limit,
-                      points=g.points, point_configs=g.point_configs)
-        results.append({"dir": group_dir, "static": g.static, "finished": summary["finished"],
-                        "wall_time_s": round(summary["wall_time_s"], 1)})
-    print(json.dumps({"run_dir": out, "groups": results}))
-
-
 def _fmt(values) -> str:
     return "/".join("nan" if v is None or not np.isfinite(v) else f"{v:.3g}" for v in values)
+
 
 
 main = cli_main(main)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import envs
-from imarl_jax import checkpoint, config as cfg, demos as demos_lib, gcl, reward as reward_lib, train
+from imarl_jax import checkpoint, config as cfg, demos as demos_lib, gcl, reward as reward_lib, runner, train
 
 TINY_IRL = ["env.num_fish=4", "env.num_neighbours=2", "env.episode_length=10", "train.num_envs=2",
             "train.total_steps=240", "train.log_every=40", "train.checkpoint_every=120", "train.progress=false",
@@ -23,7 +23,7 @@ TINY_IRL = ["env.num_fish=4", "env.num_neighbours=2", "env.episode_length=10", "
 def irl_run(tmp_path_factory):
     root = tmp_path_factory.mktemp("irl")
     config = cfg.from_dict(cfg.apply_overrides({}, [*TINY_IRL, f"gcl.demos={root / 'demos.npz'}"]))
-    summary = train.run(config, str(root / "run"), num_seeds=2, progress=False, echo=lambda *a: None)
+    summary = runner.run(config, str(root / "run"), num_seeds=2, progress=False, echo=lambda *a: None)
     return config, str(root / "run"), summary
 
 
@@ -107,7 +107,7 @@ def test_frozen_reward_transfer_trains_on_the_learned_reward(irl_run, tmp_path):
     config, run_dir, _ = irl_run
     base = [o for o in TINY_IRL if not o.startswith("gcl.")] + ["train.total_steps=80", "train.checkpoint_every=80"]
     transfer = cfg.from_dict(cfg.apply_overrides({}, [*base, f"reward.from={run_dir}", "reward.seed=1"]))
-    train.run(transfer, str(tmp_path / "transfer"), num_seeds=1, progress=False)
+    runner.run(transfer, str(tmp_path / "transfer"), num_seeds=1, progress=False)
     _, state, _ = checkpoint.restore(str(tmp_path / "transfer"))
     s = jax.tree_util.tree_map(lambda x: x[0], state)
     model = reward_lib.load(run_dir, seed=1)

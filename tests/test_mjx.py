@@ -93,13 +93,13 @@ def test_hopper_trains_records_demonstrations_and_is_refereed(tmp_path):
     """The training loop on an MJX task (one agent, episodes that terminate early or are truncated)
     end to end: train with checkpoints, record expert demonstrations, evaluate in Gymnasium.
     (Resuming is tested on the swarm; MJX states in checkpoints by the zero-size test above.)"""
-    from imarl_jax import config as cfg, demos, evaluate, train
+    from imarl_jax import config as cfg, demos, evaluate, runner
     small = ["train.num_envs=4", "train.log_every=128", "train.checkpoint_every=128", "train.progress=false",
              "replay.capacity=1024", "replay.start_size=256", "replay.refresh_every=32", "vracer.batch_size=16",
              "networks.policy_width=16", "env.episode_length=50", "train.eval_episodes=0"]
     run_dir = str(tmp_path / "hopper")
     config = cfg.load_config("configs/hopper_rl.yaml", small + ["train.total_steps=512"])
-    summary = train.run(config, run_dir, echo=lambda *a: None)
+    summary = runner.run(config, run_dir, echo=lambda *a: None)
     assert summary["finished"] and summary["env_steps"] == 512 and summary["checkpoint"] == 512
     rows = [r for r in map(__import__("json").loads, open(f"{run_dir}/metrics.jsonl")) if r["episodes"] > 0]
     assert rows and all(np.isfinite(r["episode_return"]) for r in rows)

@@ -9,7 +9,7 @@ import jax
 import numpy as np
 import pytest
 
-from imarl_jax import checkpoint, config as cfg, sweep, train
+from imarl_jax import checkpoint, config as cfg, runner, sweep
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TINY = ["env.num_fish=4", "env.num_neighbours=2", "env.episode_length=10", "train.num_envs=2",
@@ -56,7 +56,7 @@ def grid_run(tmp_path_factory):
     """4 traced points x 2 seeds on one device (also the reference of the sharded run)."""
     out = tmp_path_factory.mktemp("grid") / "grid"
     (g,) = sweep.plan(tiny_data(), sweep.parse_sweeps(GRID))
-    train.run(g.config, str(out), num_seeds=2, progress=False, points=g.points, point_configs=g.point_configs)
+    runner.run(g.config, str(out), num_seeds=2, progress=False, points=g.points, point_configs=g.point_configs)
     return g, out
 
 
@@ -68,7 +68,7 @@ def test_grid_points_equal_the_same_points_run_alone(grid_run, tmp_path):
     assert {r["point"] for r in rows} == {0, 1, 2, 3} and rows[0]["grid"] == g.points[0]
     point = 3  # learning rate 1e-3, beta 0.5
     alone = cfg.from_dict(cfg.apply_overrides(data, ["vracer.learning_rate=1e-3", "vracer.beta=0.5"]))
-    train.run(alone, str(tmp_path / "alone"), num_seeds=2, progress=False)
+    runner.run(alone, str(tmp_path / "alone"), num_seeds=2, progress=False)
     _, alone_leaves = _final_params(str(tmp_path / "alone"))
     for a, b in zip(grid_leaves, alone_leaves):
         np.testing.assert_allclose(a[2 * point:2 * point + 2], b, rtol=2e-5, atol=1e-7)
@@ -83,12 +83,12 @@ def test_traced_reward_interval_equals_the_static_one(tmp_path):
     data = tiny_data(*irl)
     (g,) = sweep.plan(data, sweep.parse_sweeps(["gcl.reward_every=4,6"]))
     assert g.config.gcl.reward_every == 2
-    train.run(g.config, str(tmp_path / "grid"), num_seeds=1, progress=False, points=g.points,
+    runner.run(g.config, str(tmp_path / "grid"), num_seeds=1, progress=False, points=g.points,
               point_configs=g.point_configs, echo=lambda *a: None)
     export = checkpoint.load_export(str(tmp_path / "grid"))
     point = g.points.index({"gcl.reward_every": 6})
     alone = cfg.from_dict(cfg.apply_overrides(data, ["gcl.reward_every=6"]))
-    train.run(alone, str(tmp_path / "alone"), num_seeds=1, progress=False)
+    runner.run(alone, str(tmp_path / "alone"), num_seeds=1, progress=False)
     single = checkpoint.load_export(str(tmp_path / "alone"))
     assert int(export["reward_updates"][point]) == int(single["reward_updates"][0]) == (120 // 2 - 9) // 3
     # Same updates at the same steps; the batched program reduces in another float order, which
@@ -137,10 +137,10 @@ import json, sys
 sys.path.insert(0, {root!r})
 import jax
 assert len(jax.devices()) == 4, jax.devices()
-from imarl_jax import config as cfg, sweep, train
+from imarl_jax import config as cfg, runner, sweep, train
 data = cfg.apply_overrides({{}}, {tiny!r})
 (g,) = sweep.plan(data, sweep.parse_sweeps({grid!r}))
-train.run(g.config, {out!r}, num_seeds=2, progress=False, points=g.points, point_configs=g.point_configs)
+runner.run(g.config, {out!r}, num_seeds=2, progress=False, points=g.points, point_configs=g.point_configs)
 print("SHARDED_OK")
 """
 

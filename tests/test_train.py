@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from imarl_jax import checkpoint, config as cfg, evaluate, replay, train, vracer
+from imarl_jax import checkpoint, config as cfg, evaluate, replay, runner, train, vracer
 from imarl_jax import distributions
 
 TINY = ["env.num_fish=4", "env.num_neighbours=2", "env.episode_length=10", "train.num_envs=2",
@@ -170,14 +170,14 @@ def test_vmapped_seeds_equal_single_seed_runs(trainer):
 
 def test_resume_continues_exactly_and_evaluate(tmp_path):
     full = tiny_config()
-    train.run(full, str(tmp_path / "full"), num_seeds=2, progress=False)
+    runner.run(full, str(tmp_path / "full"), num_seeds=2, progress=False)
     # A job killed after logging the interval to 60 but before its checkpoint: resume from 40.
     half = tiny_config("train.total_steps=60")
-    train.run(half, str(tmp_path / "half"), num_seeds=2, progress=False)
+    runner.run(half, str(tmp_path / "half"), num_seeds=2, progress=False)
     shutil.rmtree(tmp_path / "half" / "checkpoints" / "60")
     walls = {r["env_steps"]: r["wall_time"] for r in map(json.loads, open(tmp_path / "half" / "metrics.jsonl"))}
     resumed = cfg.load_config(str(tmp_path / "half" / "config.yaml"), ["train.total_steps=80"])
-    train.run(resumed, str(tmp_path / "half"), num_seeds=2, resume=True, progress=False)
+    runner.run(resumed, str(tmp_path / "half"), num_seeds=2, resume=True, progress=False)
     _, a, seeds = checkpoint.restore(str(tmp_path / "full"))
     _, b, _ = checkpoint.restore(str(tmp_path / "half"))
     assert seeds == [0, 1] and int(a.env_steps[0]) == 80
@@ -209,8 +209,8 @@ def test_nan_stops_with_intact_checkpoint(tmp_path):
     # Updates (and the blow-up) start in the second chunk, after the first checkpoint.
     bad = tiny_config("vracer.learning_rate=1e30", "train.total_steps=200", "train.checkpoint_every=20",
                       "replay.start_size=40")
-    with pytest.raises(train.NonFiniteError, match="NaN or infinity in the policy at env step"):
-        train.run(bad, str(tmp_path / "nan"), progress=False)
+    with pytest.raises(runner.NonFiniteError, match="NaN or infinity in the policy at env step"):
+        runner.run(bad, str(tmp_path / "nan"), progress=False)
     step = checkpoint.latest_step(str(tmp_path / "nan"))
     assert step is not None
     _, state, _ = checkpoint.restore(str(tmp_path / "nan"))
