@@ -80,7 +80,8 @@ def restore(run_dir: str, step: int | None = None, trainer=None):
         seeds = json.load(f)
     step = latest_step(run_dir) if step is None else step
     if step is None or not os.path.isdir(os.path.join(_dir(run_dir), str(step))):
-        raise ConfigError(f"{run_dir}: no checkpoint" + (f" at step {step}" if step is not None else ""))
+        kept = ", ".join(map(str, steps(run_dir))) or "none"
+        raise ConfigError(f"{run_dir}: no checkpoint" + (f" at step {step} (kept: {kept})" if step is not None else ""))
     trainer = trainer or train.make_train(config)
     keys = np.stack([np.asarray(jax.random.PRNGKey(s)) for s in seeds])
     shapes = jax.eval_shape(jax.vmap(trainer.init), keys)

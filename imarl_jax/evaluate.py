@@ -1,11 +1,12 @@
 """Roll out a trained policy's mean action and summarise the environment return.
 
     python -m imarl_jax.evaluate --run runs/NAME [--seed i | --all-seeds] [--episodes K] [--sample]
-                                 [--gymnasium Hopper-v4] [--set env.KEY=VALUE ...]
+                                 [--step N] [--gymnasium Hopper-v4] [--set env.KEY=VALUE ...]
 
 Prints one JSON object (one per seed with --all-seeds): mean and spread of the environment return
 over K episodes and, on the swarm, the time-averaged rotation and polarization of each episode.
-Reads the run's light export (`export.npz`), so a run trained on a GPU is evaluated anywhere.
+Reads the run's light export (`export.npz`), so a run trained on a GPU is evaluated anywhere;
+`--step N` evaluates the kept checkpoint of step N instead (the full state, restored).
 With `--gymnasium ID` the episodes run in Gymnasium's own CPU environment instead of MJX (the
 referee: what was learned in MJX must hold in the standard simulator). `--set` changes the
 environment only (`env.*`): e.g. `env.solver_iterations=16` (what a cheaper MJX solver does to a
@@ -105,8 +106,8 @@ def load_policy(run_dir: str, seed_index: int = 0, step: int | None = None, env_
 
 
 def evaluate_run(run_dir: str, seed_index: int = 0, episodes: int = 10, key: int = 12345,
-                 env_overrides: Sequence[str] = (), sample: bool = False) -> dict:
-    trainer, params, scaler, seeds, export = load_policy(run_dir, seed_index, env_overrides=env_overrides)
+                 env_overrides: Sequence[str] = (), sample: bool = False, step: int | None = None) -> dict:
+    trainer, params, scaler, seeds, export = load_policy(run_dir, seed_index, step, env_overrides=env_overrides)
     traj = rollout_policy(trainer, params, scaler, jax.random.PRNGKey(key), episodes, sample=sample)
     out = {"run": run_dir, "seed": seeds[seed_index], "env_steps": int(np.asarray(export["env_steps"])[seed_index]),
            "policy": "sample" if sample else "mean"}
@@ -117,11 +118,11 @@ def evaluate_run(run_dir: str, seed_index: int = 0, episodes: int = 10, key: int
 
 
 def evaluate_in_gymnasium(run_dir: str, gym_id: str, seed_index: int = 0, episodes: int = 10, key: int = 12345,
-                          sample: bool = False) -> dict:
+                          sample: bool = False, step: int | None = None) -> dict:
     from envs.schema import ConfigError
     from imarl_jax import referee
 
-    trainer, params, scaler, seeds, export = load_policy(run_dir, seed_index)
+    trainer, params, scaler, seeds, export = load_policy(run_dir, seed_index, step)
     expected = referee.GYMNASIUM_IDS.get(trainer.env.name)
     if expected != gym_id:
         raise ConfigError(f"--gymnasium: {gym_id} does not match the run's environment {trainer.env.name!r}"
@@ -147,6 +148,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--set", action="append", default=[], metavar="env.KEY=VALUE",
                         help="change the environment (MJX rollouts; e.g. env.solver_iterations=16)")
     parser.add_argument("--sample", action="store_true", help="draw the actions from the policy instead of its mean")
+    parser.add_argument("--step", type=int, default=None, metavar="N",
+                        help="evaluate the kept checkpoint of env step N (default: the light export)")
     args = parser.parse_args(argv)
     if args.gymnasium and args.set:
         from envs.schema import ConfigError
@@ -154,12 +157,12 @@ def main(argv: Sequence[str] | None = None) -> None:
 
     def one(i):
         if args.gymnasium:
-            return evaluate_in_gymnasium(args.run, args.gymnasium, i, args.episodes, sample=args.sample)
-        return evaluate_run(args.run, i, args.episodes, env_overrides=args.set, sample=args.sample)
+            return evaluate_in_gymnasium(args.run, args.gymnasium, i, args.episodes, sample=args.sample, step=args.step)
+        return evaluate_run(args.run, i, args.episodes, env_overrides=args.set, sample=args.sample, step=args.step)
 
     if args.all_seeds:
         from imarl_jax import checkpoint
-        for i in range(len(checkpoint.load_export(args.run)["meta"]["seeds"])):
+        for i in range(len(checkpoint.load_export(args.run, args.step)["meta"]["seeds"])):
             print(json.dumps(one(i)), flush=True)
     else:
         print(json.dumps(one(args.seed)))

@@ -203,6 +203,14 @@ def test_resume_continues_exactly_and_evaluate(tmp_path):
     assert bigger["env_overrides"] and np.isfinite(bigger["return_mean"])
     with pytest.raises(cfg.ConfigError, match="only changes the environment"):
         evaluate.evaluate_run(str(tmp_path / "full"), episodes=1, env_overrides=["vracer.gamma=0.9"])
+    # A kept checkpoint instead of the export: the latest one is the export's policy.
+    kept = checkpoint.steps(str(tmp_path / "full"))
+    latest = evaluate.evaluate_run(str(tmp_path / "full"), seed_index=1, episodes=3, step=kept[-1])
+    assert latest["env_steps"] == 80 and latest["returns"] == report["returns"]
+    older = evaluate.evaluate_run(str(tmp_path / "full"), seed_index=1, episodes=3, step=kept[0])
+    assert older["env_steps"] == kept[0] < 80
+    with pytest.raises(cfg.ConfigError, match=f"no checkpoint at step 7 \\(kept: {', '.join(map(str, kept))}\\)"):
+        evaluate.evaluate_run(str(tmp_path / "full"), episodes=1, step=7)
 
 
 def test_nan_stops_with_intact_checkpoint(tmp_path):
