@@ -2,8 +2,9 @@
 
     python -m imarl_jax.analyze --run runs/NAME [--seed i] [--out runs/NAME/report] [--no-animation]
 
-Reads only `config.yaml`, `metrics.jsonl` and the light export `export.npz` (or a checkpoint when
-there is no export), so a run trained on a GPU is analysed on a CPU; nothing is retrained. The
+Reads only `config.yaml`, `metrics.jsonl`, the light export `export.npz` (or a checkpoint when
+there is no export) and, when present, `evaluation.jsonl` (lines of `imarl_jax.evaluate` for
+checkpoints, appended by the user; the MuJoCo validation figure marks them), so a run trained on a GPU is analysed on a CPU; nothing is retrained. The
 episodes it shows are rolled out afresh with the policy mean (and, for the demonstrations, read
 from the run's demonstration file when it is present, else simulated with the zone model).
 """
@@ -91,6 +92,34 @@ def _demo_episodes(config, env, count: int) -> list[dict]:
             for k in range(count)]
 
 
+def checkpoint_evaluations(path: str, seed: int) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Policy-mean evaluations of a run's checkpoints from `evaluation.jsonl` (lines printed by
+    `imarl_jax.evaluate`, appended by the user), for the seed `seed`: label ("MJX" or the
+    Gymnasium id) -> (env steps, mean return, std), one point per step (the last line wins).
+    Evaluations in a changed environment (`--set`) or of the sampled policy are left out."""
+    from envs.schema import ConfigError
+    if not os.path.exists(path):
+        return {}
+    points: dict[str, dict[int, tuple[float, float]]] = {}
+    with open(path) as f:
+        for number, line in enumerate(f, 1):
+            if not line.strip():
+                continue
+            try:
+                row = json.loads(line)
+                step, mean, std = int(row["env_steps"]), float(row["return_mean"]), float(row["return_std"])
+                if row["seed"] != seed or row["policy"] != "mean" or row.get("env_overrides"):
+                    continue
+                points.setdefault("policy mean, " + row.get("gymnasium", "MJX"), {})[step] = (mean, std)
+            except (ValueError, KeyError, TypeError) as err:
+                raise ConfigError(f"{path}: line {number} is not an evaluate summary ({err})") from None
+    out = {}
+    for label, by_step in points.items():
+        at = np.asarray(sorted(by_step))
+        out[label] = (at, np.asarray([by_step[a][0] for a in at]), np.asarray([by_step[a][1] for a in at]))
+    return out
+
+
 def analyze(run_dir: str, seed: int = 0, out: str | None = None, episodes: int = 2, animation: bool = True) -> dict:
     out = out or os.path.join(run_dir, "report")
     os.makedirs(out, exist_ok=True)
@@ -174,7 +203,12 @@ def analyze(run_dir: str, seed: int = 0, out: str | None = None, episodes: int =
             from imarl_jax import demos as demos_lib
             d = demos_lib.load(config.gcl.demos)
             expert = float(d.rewards.sum(axis=1).mean())
-        save("validation", plots.validation(steps, returns, learned_return, expert, f"{config.env.name}: IRL validation"))
+        evaluations = checkpoint_evaluations(os.path.join(run_dir, "evaluation.jsonl"), seeds[seed])
+        if evaluations:
+            numbers["checkpoint_evaluations"] = {k: {"env_steps": v[0].tolist(), "return_mean": v[1].tolist()}
+                                                 for k, v in evaluations.items()}
+        save("validation", plots.validation(steps, returns, learned_return, expert, f"{config.env.name}: IRL validation",
+                                            evaluations=evaluations))
     numbers["final_metrics"] = [{k: v for k, v in r.items() if k != "episodes_detail"}
                                 for r in rows if r["env_steps"] == max(q["env_steps"] for q in rows)]
     with open(os.path.join(out, "numbers.json"), "w") as f:

@@ -145,14 +145,18 @@ def per_fish_reward(rewards: np.ndarray, t: int):
 
 
 def validation(steps: np.ndarray, env_return: np.ndarray, learned_return: np.ndarray | None,
-               expert_return: float | None, title: str, window: int = 100):
-    """MuJoCo validation: IRL environment return (running median, 80% band), the learned-reward
-    return (on its own axis, right: its scale is the reward network's bound, not the task's) and
-    the expert's return, against environment steps."""
+               expert_return: float | None, title: str, window: int = 100,
+               evaluations: Mapping[str, tuple[np.ndarray, np.ndarray, np.ndarray]] | None = None):
+    """MuJoCo validation: IRL environment return of the training episodes (running median, 80%
+    band), the learned-reward return (on its own axis, right: its scale is the reward network's
+    bound, not the task's) and the expert's return, against environment steps. `evaluations`
+    (label -> checkpoint steps, mean, std) adds the policy-mean evaluations of checkpoints."""
     fig, ax = plt.subplots(figsize=(6.4, 4.0))
     median, lo, hi = running_band(env_return, window)
-    lines = ax.plot(steps, median, label="IRL policy, environment return")
+    lines = ax.plot(steps, median, label="IRL policy, training episodes (median)")
     ax.fill_between(steps, lo, hi, alpha=0.2, linewidth=0)
+    for (label, (at, mean, std)), marker in zip((evaluations or {}).items(), "osD^v"):
+        lines.append(ax.errorbar(at, mean, yerr=std, fmt=marker, markersize=4, capsize=2, label=label))
     if expert_return is not None:
         lines.append(ax.axhline(expert_return, color="k", linestyle="--", linewidth=1,
                                 label="expert (environment return)"))

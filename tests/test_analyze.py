@@ -33,7 +33,10 @@ def test_every_figure_draws_labelled_axes(tmp_path):
         plots.reward_sensitivity(np.linspace(-3, 3, 7), {"t = 1": (np.zeros(7), np.ones(7))}),
         plots.per_fish_reward(rng.normal(size=n), 500),
         plots.validation(steps, rng.normal(size=40), rng.normal(size=40), 3.0, "hopper"),
+        plots.validation(steps, rng.normal(size=40), None, None, "hopper",
+                         evaluations={"policy mean, MJX": (steps[::10], np.ones(4), np.ones(4))}),
     ]
+    assert "policy mean, MJX" in [t.get_text() for t in figures[-1].axes[0].get_legend().get_texts()]
     for i, fig in enumerate(figures):
         for ax in fig.axes:
             # A twin axis (validation's learned-reward scale) shares the x axis it does not draw.
@@ -73,3 +76,25 @@ def test_metrics_of_a_resumed_killed_run_count_each_interval_once(tmp_path):
     assert [r["episode_return"] for r in got if r["env_steps"] == 30] == [-1.0, -1.0]
     assert metrics.truncate(str(tmp_path), 20) == 2.0
     assert [r["env_steps"] for r in metrics.read(str(tmp_path))] == [10, 10, 20, 20]
+
+
+def test_checkpoint_evaluations_from_evaluate_lines(tmp_path):
+    import pytest
+
+    from envs.schema import ConfigError
+    path = tmp_path / "evaluation.jsonl"
+    row = lambda seed, step, mean, **kw: json.dumps(  # noqa: E731
+        {"run": "r", "seed": seed, "env_steps": step, "policy": "mean", "return_mean": mean, "return_std": 1.0, **kw})
+    lines = [row(0, 200, 5.0), row(0, 100, 3.0), row(1, 100, 9.0), row(0, 200, 6.0),  # 200 again: the last wins
+             row(0, 100, 4.0, gymnasium="Hopper-v4"), row(0, 300, 0.0, policy="sample"),
+             row(0, 300, 0.0, env_overrides=["env.solver_iterations=100"]), ""]
+    path.write_text("\n".join(lines) + "\n")
+    got = analyze.checkpoint_evaluations(str(path), seed=0)
+    assert sorted(got) == ["policy mean, Hopper-v4", "policy mean, MJX"]
+    at, mean, std = got["policy mean, MJX"]
+    assert at.tolist() == [100, 200] and mean.tolist() == [3.0, 6.0] and std.tolist() == [1.0, 1.0]
+    assert got["policy mean, Hopper-v4"][1].tolist() == [4.0]
+    assert analyze.checkpoint_evaluations(str(tmp_path / "none.jsonl"), seed=0) == {}
+    path.write_text(lines[0] + "\n" + '{"seed": 0}' + "\n")
+    with pytest.raises(ConfigError, match="evaluation.jsonl: line 2 is not an evaluate summary"):
+        analyze.checkpoint_evaluations(str(path), seed=0)
