@@ -4,9 +4,10 @@
 
 Reads only `config.yaml`, `metrics.jsonl`, the light export `export.npz` (or a checkpoint when
 there is no export) and, when present, `evaluation.jsonl` (lines of `imarl_jax.evaluate` for
-checkpoints, appended by the user; the MuJoCo validation figure marks them), so a run trained on a GPU is analysed on a CPU; nothing is retrained. The
-episodes it shows are rolled out afresh with the policy mean (and, for the demonstrations, read
-from the run's demonstration file when it is present, else simulated with the zone model).
+checkpoints, appended by the user; the MuJoCo validation figure marks them), so a run trained on
+a GPU is analysed on a CPU; nothing is retrained. The episodes it shows are rolled out afresh with
+the policy mean (and, for the demonstrations, read from the run's demonstration file when it is
+present, else simulated with the zone model).
 """
 
 from __future__ import annotations
@@ -108,7 +109,8 @@ def checkpoint_evaluations(path: str, seed: int) -> dict[str, tuple[np.ndarray, 
             try:
                 row = json.loads(line)
                 step, mean, std = int(row["env_steps"]), float(row["return_mean"]), float(row["return_std"])
-                if row["seed"] != seed or row["policy"] != "mean" or row.get("env_overrides"):
+                # Lines without "policy" come from evaluate before --sample existed: the mean.
+                if row["seed"] != seed or row.get("policy", "mean") != "mean" or row.get("env_overrides"):
                     continue
                 points.setdefault("policy mean, " + row.get("gymnasium", "MJX"), {})[step] = (mean, std)
             except (ValueError, KeyError, TypeError) as err:
@@ -207,8 +209,8 @@ def analyze(run_dir: str, seed: int = 0, out: str | None = None, episodes: int =
         if evaluations:
             numbers["checkpoint_evaluations"] = {k: {"env_steps": v[0].tolist(), "return_mean": v[1].tolist()}
                                                  for k, v in evaluations.items()}
-        save("validation", plots.validation(steps, returns, learned_return, expert, f"{config.env.name}: IRL validation",
-                                            evaluations=evaluations))
+        save("validation", plots.validation(steps, returns, learned_return, expert,
+                                            f"{config.env.name}: IRL validation", evaluations=evaluations))
     numbers["final_metrics"] = [{k: v for k, v in r.items() if k != "episodes_detail"}
                                 for r in rows if r["env_steps"] == max(q["env_steps"] for q in rows)]
     with open(os.path.join(out, "numbers.json"), "w") as f:

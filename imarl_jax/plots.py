@@ -155,8 +155,11 @@ def validation(steps: np.ndarray, env_return: np.ndarray, learned_return: np.nda
     median, lo, hi = running_band(env_return, window)
     lines = ax.plot(steps, median, label="IRL policy, training episodes (median)")
     ax.fill_between(steps, lo, hi, alpha=0.2, linewidth=0)
-    for (label, (at, mean, std)), marker in zip((evaluations or {}).items(), "osD^v"):
-        lines.append(ax.errorbar(at, mean, yerr=std, fmt=marker, markersize=4, capsize=2, label=label))
+    # Distinct from the learned-reward line; open markers, so coinciding evaluations stay visible.
+    styles = [("o", "tab:red", 4), ("s", "tab:green", 7), ("D", "tab:purple", 9), ("^", "tab:brown", 11)]
+    for (label, (at, mean, std)), (marker, color, size) in zip((evaluations or {}).items(), styles):
+        lines.append(ax.errorbar(at, mean, yerr=std, fmt=marker, color=color, markersize=size, markerfacecolor="none",
+                                 capsize=2, label=label))
     if expert_return is not None:
         lines.append(ax.axhline(expert_return, color="k", linestyle="--", linewidth=1,
                                 label="expert (environment return)"))
