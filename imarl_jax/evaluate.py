@@ -161,8 +161,16 @@ def main(argv: Sequence[str] | None = None) -> None:
         return evaluate_run(args.run, i, args.episodes, env_overrides=args.set, sample=args.sample, step=args.step)
 
     if args.all_seeds:
+        import os
+
         from imarl_jax import checkpoint
-        for i in range(len(checkpoint.load_export(args.run, args.step)["meta"]["seeds"])):
+        seeds_file = os.path.join(args.run, "seeds.json")
+        if os.path.exists(seeds_file):  # no restore of a full checkpoint just to count the seeds
+            with open(seeds_file) as f:
+                count = len(json.load(f))
+        else:
+            count = len(checkpoint.load_export(args.run, args.step)["meta"]["seeds"])
+        for i in range(count):
             print(json.dumps(one(i)), flush=True)
     else:
         print(json.dumps(one(args.seed)))

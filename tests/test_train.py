@@ -168,7 +168,7 @@ def test_vmapped_seeds_equal_single_seed_runs(trainer):
                            np.asarray(jax.tree_util.tree_leaves(both.policy_params)[0][1]))
 
 
-def test_resume_continues_exactly_and_evaluate(tmp_path):
+def test_resume_continues_exactly_and_evaluate(tmp_path, capsys):
     full = tiny_config()
     runner.run(full, str(tmp_path / "full"), num_seeds=2, progress=False)
     # A job killed after logging the interval to 60 but before its checkpoint: resume from 40.
@@ -211,6 +211,10 @@ def test_resume_continues_exactly_and_evaluate(tmp_path):
     assert older["env_steps"] == kept[0] < 80
     with pytest.raises(cfg.ConfigError, match=f"no checkpoint at step 7 \\(kept: {', '.join(map(str, kept))}\\)"):
         evaluate.evaluate_run(str(tmp_path / "full"), episodes=1, step=7)
+    capsys.readouterr()
+    evaluate.main(["--run", str(tmp_path / "full"), "--all-seeds", "--episodes", "1", "--step", str(kept[0])])
+    lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert [(r["seed"], r["env_steps"]) for r in lines] == [(0, kept[0]), (1, kept[0])]
 
 
 def test_nan_stops_with_intact_checkpoint(tmp_path):
