@@ -10,7 +10,10 @@ product of the known trip counts of the loops around it; a branch counts as take
 bound; a loop whose trip count XLA does not know counts the chunk's number of blocks) and the MB
 it moves per call. `copy_mb_per_iteration`: what the copies that run at least once per iteration
 move, per iteration; `launches_per_iteration`: device operations (on a GPU,
-kernels) per iteration, a branch counted as its larger side, block-end work amortised. A
+kernels) per iteration, a branch counted as its larger side, block-end work amortised;
+`launches_per_iteration_rng_unrolled` counts each of the rolled threefry loops that JAX emits on
+the CPU only as one operation (on the CPU they are three quarters of the count; a GPU program
+has the hash unrolled into fusions instead). A
 replay-sized copy inside the per-iteration scan costs a memory sweep per iteration; this finds it
 without a profiler (session 5: the IRL iteration on an H200 was 4x slower in a multi-block call
 than in a one-block call).
@@ -115,11 +118,22 @@ NOT_LAUNCHED = {"parameter", "get-tuple-element", "tuple", "constant", "bitcast"
                 "after-all", "opt-barrier", "optimization-barrier", "partition-id", "replica-id"}
 
 
-def launches_per_iteration(hlo: str, iterations: int, unknown_trips: int = 1) -> float:
+def rolled_rng_loops(hlo: str) -> set[str]:
+    """The while instructions of JAX's threefry hash: JAX rolls the hash's five rounds into a
+    `fori_loop` on the CPU only (`_threefry2x32_cpu_lowering_rule`); a GPU gets them unrolled
+    into fusions. Recognised by the trip count and the u32[4] rotation constants they carry."""
+    instructions, callees = parse(hlo)
+    return {name for rows in callees.values() for kind, target, n, op, name in rows
+            if op == "while" and kind == "body" and n == 5
+            and any(shape.startswith("(") and "u32[4]" in shape for _, shape, _ in instructions.get(target, []))}
+
+
+def launches_per_iteration(hlo: str, iterations: int, unknown_trips: int = 1, skip: set[str] = frozenset()) -> float:
     """Device operations (fusions, library calls, copies, ...) per call, divided by `iterations`:
     a while loop counts its body times its known trip count, a conditional its largest branch.
     On a GPU each is a kernel launch, so this is what launch latency multiplies; the block-end
-    work is included, amortised over the iterations."""
+    work is included, amortised over the iterations. The while instructions named in `skip` count
+    as one operation each (`rolled_rng_loops`: on the CPU, what a GPU runs as a fusion)."""
     instructions, callees = parse(hlo, unknown_trips)
     entry = entry_computation(hlo)
     memo: dict[str, float] = {}
@@ -130,7 +144,9 @@ def launches_per_iteration(hlo: str, iterations: int, unknown_trips: int = 1) ->
             own = sum(op not in NOT_LAUNCHED for _, _, op in instructions.get(comp, []))
             loops, branches = 0.0, collections.defaultdict(list)
             for kind, target, n, op, name in callees.get(comp, []):
-                if op == "while":
+                if op == "while" and name in skip:
+                    loops += 1 if kind == "body" else 0
+                elif op == "while":
                     loops += n * launches(target)
                 elif op == "conditional":
                     branches[name].append(launches(target))
@@ -172,6 +188,9 @@ def main(argv=None) -> None:
     print(json.dumps({"benchmark": "hlo_copies", "config": args.config, "iterations": n, "seeds": args.seeds,
                       "copies": len(copies), "copy_mb_per_iteration": round(per_iteration, 2),
                       "launches_per_iteration": round(launches_per_iteration(hlo, n, unknown_trips=n // b), 1),
+                      # The same with each rolled threefry loop (CPU only) counted as one operation.
+                      "launches_per_iteration_rng_unrolled": round(launches_per_iteration(
+                          hlo, n, unknown_trips=n // b, skip=rolled_rng_loops(hlo)), 1),
                       "top": copies[:args.top], "backend": jax.default_backend(),
                       "device": getattr(jax.devices()[0], "device_kind", "cpu"), "jax": jax.__version__,
                       "xla_flags": os.environ.get("XLA_FLAGS", "")}), flush=True)

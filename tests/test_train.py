@@ -138,6 +138,11 @@ def test_no_replay_sized_copy_runs_per_iteration(trainer):
     obs_shaped = re.compile(rf"\[(1,)?{rows},{envs},{state.replay.obs.shape[3]},{state.replay.obs.shape[4]}\]")
     per_block = [c for c in copies if c["runs_per_call"] >= blocks and obs_shaped.search(c["shape"])]
     assert not per_block, per_block
+    # The launch count: on the CPU, JAX's threefry hash is a rolled 5-trip loop (unrolled on a
+    # GPU); counted as one operation each, the loops leave a smaller, positive count.
+    rng_loops = hlo_copies.rolled_rng_loops(hlo)
+    assert rng_loops
+    assert 0 < hlo_copies.launches_per_iteration(hlo, n, skip=rng_loops) < hlo_copies.launches_per_iteration(hlo, n)
 
 
 def test_training_episodes_start_from_fresh_states(trainer):
