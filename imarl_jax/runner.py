@@ -217,10 +217,10 @@ def run_sweep(config_path: str | None, overrides: Sequence[str], sweeps: Sequenc
     results = []
     for g in groups:
         group_dir = os.path.join(out, g.name)
-        resume = bool(resume) and os.path.exists(os.path.join(group_dir, "checkpoints"))
+        group_resume = bool(resume) and os.path.exists(os.path.join(group_dir, "checkpoints"))
         print(f"group {g.name}: {g.static or 'no static values'}, {len(g.points)} traced points x {num_seeds} seeds",
               file=sys.stderr)
-        summary = run(g.config, group_dir, num_seeds=num_seeds, resume=resume,
+        summary = run(g.config, group_dir, num_seeds=num_seeds, resume=group_resume,
                       progress=progress, time_limit_s=time_limit_s,
                       points=g.points, point_configs=g.point_configs)
         results.append({"dir": group_dir, "static": g.static, "finished": summary["finished"],

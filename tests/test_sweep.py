@@ -165,3 +165,22 @@ def test_sweep_section_of_a_config_file():
     assert len(groups) == 3 and sum(len(g.points) for g in groups) == 144
     with pytest.raises(cfg.ConfigError, match="sweep"):
         sweep.grid_from_config({"vracer.beta": 0.3})
+
+
+def test_a_stopped_sweep_resumes_every_group(tmp_path):
+    """`--resume` of a sweep: every group (a program of its own) continues from its checkpoint."""
+    import yaml
+    path = tmp_path / "tiny.yaml"
+    path.write_text(yaml.safe_dump(tiny_data("train.total_steps=40", "train.checkpoint_every=40")))
+    out = str(tmp_path / "grid")
+    axes = ["networks.policy_width=8,16", "vracer.learning_rate=1e-3,1e-4"]  # 2 groups x 2 traced points
+    first = runner.run_sweep(str(path), [], axes, num_seeds=1, out_dir=out, progress=False)
+    assert [g["finished"] for g in first["groups"]] == [True, True]
+    before = {g["dir"]: open(os.path.join(g["dir"], "metrics.jsonl")).read() for g in first["groups"]}
+    again = runner.run_sweep(None, ["train.total_steps=80"], [], num_seeds=1, resume=out, progress=False)
+    assert [g["dir"] for g in again["groups"]] == [g["dir"] for g in first["groups"]]
+    for g in again["groups"]:
+        assert checkpoint.latest_step(g["dir"]) == 80
+        rows = [json.loads(line) for line in open(os.path.join(g["dir"], "metrics.jsonl"))]
+        assert sorted((r["point"], r["env_steps"]) for r in rows) == [(0, 40), (0, 80), (1, 40), (1, 80)]
+        assert open(os.path.join(g["dir"], "metrics.jsonl")).read().startswith(before[g["dir"]])  # continued
