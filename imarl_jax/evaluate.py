@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 from typing import Sequence
 
 import jax
@@ -83,8 +84,6 @@ def summarise(traj: dict) -> dict:
 def load_policy(run_dir: str, seed_index: int = 0, step: int | None = None, env_overrides: Sequence[str] = ()):
     """(trainer, policy params, scaler, seeds, export) of one seed, from the light export;
     `env_overrides` ("env.KEY=VALUE") change the environment the trainer builds."""
-    import os
-
     from envs.schema import ConfigError
     from imarl_jax import checkpoint, train
     from imarl_jax.config import load_config
@@ -161,8 +160,6 @@ def main(argv: Sequence[str] | None = None) -> None:
         return evaluate_run(args.run, i, args.episodes, env_overrides=args.set, sample=args.sample, step=args.step)
 
     if args.all_seeds:
-        import os
-
         from imarl_jax import checkpoint
         seeds_file = os.path.join(args.run, "seeds.json")
         if os.path.exists(seeds_file):  # no restore of a full checkpoint just to count the seeds
