@@ -255,11 +255,14 @@ def make_swarm_demos(out: str, num: int = 50, min_rotation: float = 0.8, seed: i
     return out
 
 
-def record_from_run(run_dir: str, out: str, episodes: int, seed_index: int = 0, key: int = 0) -> str:
+def record_from_run(run_dir: str, out: str, episodes: int, seed_index: int = 0, key: int = 0,
+                    step: int | None = None) -> str:
     """Demonstrations from a trained policy's mean action (an expert made by RL), in the file
-    format above; episodes that terminate early are padded and carry `lengths`."""
+    format above; episodes that terminate early are padded and carry `lengths`. `step` takes the
+    kept checkpoint of that environment step instead of the run's latest export (RL returns
+    oscillate: the best checkpoint may not be the last)."""
     from imarl_jax import evaluate
-    trainer, params, scaler, seeds, export = evaluate.load_policy(run_dir, seed_index)
+    trainer, params, scaler, seeds, export = evaluate.load_policy(run_dir, seed_index, step)
     traj = jax.device_get(evaluate.rollout_policy(trainer, params, scaler, jax.random.PRNGKey(key), episodes,
                                                   record=True))
     done = np.asarray(traj["done"])
@@ -313,11 +316,13 @@ def main(argv: Sequence[str] | None = None) -> None:
     fr.add_argument("--episodes", type=int, default=100)
     fr.add_argument("--out", required=True)
     fr.add_argument("--key", type=int, default=0, help="random key of the rollouts (resets, noise)")
+    fr.add_argument("--step", type=int, default=None, metavar="N",
+                    help="record from the kept checkpoint of env step N (default: the light export)")
     args = parser.parse_args(argv)
     if args.command == "from-run":
         if args.episodes < 1:
             raise ConfigError("--episodes must be >= 1")
-        path = record_from_run(args.run, args.out, args.episodes, args.seed, args.key)
+        path = record_from_run(args.run, args.out, args.episodes, args.seed, args.key, args.step)
         demos = load(path)
         print(json.dumps({"out": path, "episodes": demos.num_episodes,
                           "return_mean": float(np.mean(demos.meta["returns"])),

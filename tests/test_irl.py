@@ -158,3 +158,7 @@ def test_demos_from_run_records_the_policy_in_the_demo_format(irl_run, tmp_path,
     np.testing.assert_allclose(d.rewards.mean(axis=2).sum(axis=1), np.asarray(d.meta["returns"]), rtol=1e-5)
     # The global reward is the rotation after each step over T (10); the recorded rotation is that of s_t.
     np.testing.assert_allclose(10 * d.rewards[:, :-1].mean(axis=2), d.extras["rotation"][:, 1:], rtol=1e-4, atol=1e-5)
+    assert d.meta["source_env_steps"] == 240  # the latest export by default; --step takes a kept checkpoint
+    older = str(tmp_path / "older.npz")
+    demos_lib.main(["from-run", "--run", run_dir, "--step", "120", "--episodes", "1", "--out", older])
+    assert demos_lib.load(older, env_name="swarm", num_agents=4).meta["source_env_steps"] == 120
