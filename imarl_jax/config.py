@@ -108,6 +108,9 @@ class GclConfig:
     weight_temperature: float = spec(1.0, low=0.0, low_open=True,
                                      doc="divides log q in the importance weights; 1 is exact (SPEC 5); "
                                          "T (episode length) pools per-step geometric-mean densities")
+    weight_decay: float = spec(0.0, low=0.0,
+                               doc="decoupled shrink of the reward weights per update, times the learning "
+                                   "rate (AdamW); 0: none, as SPEC 5")
     adam_b1: float = spec(0.9, low=0.0, high=1.0)
     adam_b2: float = spec(0.999, low=0.0, high=1.0)
     adam_eps: float = spec(1e-8, low=0.0, low_open=True)

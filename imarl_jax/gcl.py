@@ -38,6 +38,7 @@ class HParams:
     reward_every: jax.Array        # int32 environment steps
     demo_batch: jax.Array          # int32 M1
     background_batch: jax.Array    # int32 M2
+    weight_decay: jax.Array        # decoupled (AdamW) shrink per update, times the learning rate
 
     @classmethod
     def from_config(cls, gcl_config) -> "HParams":
@@ -45,7 +46,7 @@ class HParams:
         i = lambda x: jnp.asarray(x, jnp.int32)  # noqa: E731
         return cls(learning_rate=f(gcl_config.learning_rate), weight_temperature=f(gcl_config.weight_temperature),
                    reward_every=i(gcl_config.reward_every), demo_batch=i(gcl_config.demo_batch),
-                   background_batch=i(gcl_config.background_batch))
+                   background_batch=i(gcl_config.background_batch), weight_decay=f(gcl_config.weight_decay))
 
 
 @struct.dataclass
@@ -345,7 +346,10 @@ def update(state: GCLState, key: jax.Array, hp: HParams, reward_fn: Callable, op
 
     (loss, (returns, log_z)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
     direction, opt_state = optimizer.update(grads, state.opt_state, state.params)
-    params = jax.tree_util.tree_map(lambda p, d: p - hp.learning_rate * d, state.params, direction)
+    # Decoupled weight decay: off by default (SPEC 5 has none), an option against the learned
+    # reward's oscillation seen in the MuJoCo runs; with 0 the step is exactly Adam's.
+    params = jax.tree_util.tree_map(lambda p, d: p - hp.learning_rate * (d + hp.weight_decay * p),
+                                    state.params, direction)
     masked = jnp.where(batch.valid, log_w, -jnp.inf)
     stats = {"objective": -loss, "log_z": log_z, "ess": effective_sample_size(masked),
              "ess_z": effective_sample_size(masked + returns),

@@ -5,6 +5,7 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 from scipy import stats
 
@@ -272,3 +273,29 @@ def test_weight_temperature_pools_tempered_densities():
     tempered = gcl.log_weights(log_q, batch, jnp.int32(1), 2, 1, "full", 100.0)
     exact = gcl.log_weights(log_q, batch, jnp.int32(1), 2, 1, "full", 1.0)
     assert gcl.effective_sample_size(tempered) > gcl.effective_sample_size(exact)
+
+
+def test_weight_decay_shrinks_the_reward_weights_decoupled_from_adam():
+    """gcl.weight_decay: the step is Adam's direction plus wd * params, both times the learning
+    rate (the same batch and gradient with and without it differ by exactly lr * wd * params)."""
+    net, reward = _network(), networks.Reward(widths=(6,), output_scale=1.0)
+    key = jax.random.PRNGKey(11)
+    demos = _demos(key)
+    state, _, _ = _fill(_empty_state(net, net.init(key, jnp.zeros((D,))), demos, slots=3), net, demos,
+                        inserts=3, key=jax.random.PRNGKey(12))
+    params = reward.init(key, jnp.zeros((D + A,)))
+    optimizer = optax.scale_by_adam()
+    state = state.replace(params=params, opt_state=optimizer.init(params))
+    reward_fn = lambda p, o, a: reward.apply(p, jnp.concatenate([o, a], axis=-1))  # noqa: E731
+
+    def step(weight_decay):
+        hp = gcl.HParams(learning_rate=jnp.float32(0.01), weight_temperature=jnp.float32(1.0),
+                         reward_every=jnp.int32(10), demo_batch=jnp.int32(2), background_batch=jnp.int32(2),
+                         weight_decay=jnp.float32(weight_decay))
+        new, _ = gcl.update(state, jax.random.PRNGKey(13), hp, reward_fn, optimizer, demos, lambda x: x, 2, 2, "full")
+        return new.params
+
+    plain, decayed = step(0.0), step(0.5)
+    for p0, p1, p2 in zip(*(jax.tree_util.tree_leaves(t) for t in (params, plain, decayed))):
+        np.testing.assert_allclose(p2, p1 - 0.01 * 0.5 * p0, rtol=1e-6, atol=1e-7)
+    assert any(float(jnp.max(jnp.abs(p))) > 0 for p in jax.tree_util.tree_leaves(params))
