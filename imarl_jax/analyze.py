@@ -93,11 +93,13 @@ def _demo_episodes(config, env, count: int) -> list[dict]:
             for k in range(count)]
 
 
-def checkpoint_evaluations(path: str, seed: int) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+def checkpoint_evaluations(path: str, seed: int, point: int | None = None
+                           ) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """Policy-mean evaluations of a run's checkpoints from `evaluation.jsonl` (lines printed by
-    `imarl_jax.evaluate`, appended by the user), for the seed `seed`: label ("MJX" or the
-    Gymnasium id) -> (env steps, mean return, std), one point per step (the last line wins).
-    Evaluations in a changed environment (`--set`) or of the sampled policy are left out."""
+    `imarl_jax.evaluate`, appended by the user), for the seed `seed` (and in a sweep the grid
+    point `point`): label ("MJX" or the Gymnasium id) -> (env steps, mean return, std), one point
+    per step (the last line wins). Evaluations in a changed environment (`--set`) or of the
+    sampled policy are left out."""
     from envs.schema import ConfigError
     if not os.path.exists(path):
         return {}
@@ -110,7 +112,8 @@ def checkpoint_evaluations(path: str, seed: int) -> dict[str, tuple[np.ndarray, 
                 row = json.loads(line)
                 step, mean, std = int(row["env_steps"]), float(row["return_mean"]), float(row["return_std"])
                 # Lines without "policy" come from evaluate before --sample existed: the mean.
-                if row["seed"] != seed or row.get("policy", "mean") != "mean" or row.get("env_overrides"):
+                if (row["seed"] != seed or row.get("point") != point or row.get("policy", "mean") != "mean"
+                        or row.get("env_overrides")):
                     continue
                 points.setdefault("policy mean, " + row.get("gymnasium", "MJX"), {})[step] = (mean, std)
             except (ValueError, KeyError, TypeError) as err:
@@ -205,7 +208,8 @@ def analyze(run_dir: str, seed: int = 0, out: str | None = None, episodes: int =
             from imarl_jax import demos as demos_lib
             d = demos_lib.load(config.gcl.demos)
             expert = float(d.rewards.sum(axis=1).mean())
-        evaluations = checkpoint_evaluations(os.path.join(run_dir, "evaluation.jsonl"), seeds[seed])
+        evaluations = checkpoint_evaluations(os.path.join(run_dir, "evaluation.jsonl"), seeds[seed],
+                                             evaluate.batch_label(run_dir, seed).get("point"))
         if evaluations:
             numbers["checkpoint_evaluations"] = {k: {"env_steps": v[0].tolist(), "return_mean": v[1].tolist()}
                                                  for k, v in evaluations.items()}
@@ -280,7 +284,8 @@ def write_html(path: str, run_dir: str, config, numbers: dict, figures: dict[str
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m imarl_jax.analyze", description=__doc__.split("\n")[0])
     parser.add_argument("--run", required=True)
-    parser.add_argument("--seed", type=int, default=0, help="index of the seed whose episodes are shown")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="index of the seed whose episodes are shown (a sweep's: grid point x seed)")
     parser.add_argument("--out", default=None, help="output folder (default RUN/report)")
     parser.add_argument("--episodes", type=int, default=2, help="learned-policy episodes rolled out")
     parser.add_argument("--no-animation", action="store_true")

@@ -104,12 +104,24 @@ def load_policy(run_dir: str, seed_index: int = 0, step: int | None = None, env_
     return trainer, params, scaler, seeds, export
 
 
+def batch_label(run_dir: str, index: int) -> dict:
+    """{"point": p, "grid": {key: value}} of batch element `index` of a sweep's run directory (its
+    batch axis is grid point x seed, point-major, as `grid.json` records); {} for a plain run."""
+    path = os.path.join(run_dir, "grid.json")
+    if not os.path.exists(path):
+        return {}
+    with open(path) as f:
+        grid = json.load(f)
+    point = index // len(grid["seeds"])
+    return {"point": point, "grid": grid["points"][point]}
+
+
 def evaluate_run(run_dir: str, seed_index: int = 0, episodes: int = 10, key: int = 12345,
                  env_overrides: Sequence[str] = (), sample: bool = False, step: int | None = None) -> dict:
     trainer, params, scaler, seeds, export = load_policy(run_dir, seed_index, step, env_overrides=env_overrides)
     traj = rollout_policy(trainer, params, scaler, jax.random.PRNGKey(key), episodes, sample=sample)
-    out = {"run": run_dir, "seed": seeds[seed_index], "env_steps": int(np.asarray(export["env_steps"])[seed_index]),
-           "policy": "sample" if sample else "mean"}
+    out = {"run": run_dir, "seed": seeds[seed_index], **batch_label(run_dir, seed_index),
+           "env_steps": int(np.asarray(export["env_steps"])[seed_index]), "policy": "sample" if sample else "mean"}
     if env_overrides:
         out["env_overrides"] = list(env_overrides)
     out.update(summarise(jax.device_get(traj)))
@@ -131,7 +143,7 @@ def evaluate_in_gymnasium(run_dir: str, gym_id: str, seed_index: int = 0, episod
     base, steps = jax.random.PRNGKey(key), iter(range(1 << 62))
     returns = referee.gymnasium_returns(lambda o: np.asarray(act(o, jax.random.fold_in(base, next(steps)))),
                                         gym_id, episodes, seed=key)
-    return {"run": run_dir, "seed": seeds[seed_index], "gymnasium": gym_id,
+    return {"run": run_dir, "seed": seeds[seed_index], **batch_label(run_dir, seed_index), "gymnasium": gym_id,
             "env_steps": int(np.asarray(export["env_steps"])[seed_index]), "episodes": episodes,
             "policy": "sample" if sample else "mean",
             "return_mean": float(returns.mean()), "return_std": float(returns.std()), "returns": returns.tolist()}
@@ -140,7 +152,8 @@ def evaluate_in_gymnasium(run_dir: str, gym_id: str, seed_index: int = 0, episod
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m imarl_jax.evaluate", description=__doc__.split("\n")[0])
     parser.add_argument("--run", required=True)
-    parser.add_argument("--seed", type=int, default=0, help="index of the seed within the run")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="index of the seed within the run (a sweep's: grid point x seed, point-major)")
     parser.add_argument("--all-seeds", action="store_true", help="one JSON line per seed of the run")
     parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument("--gymnasium", default=None, metavar="ID", help="referee: roll out in Gymnasium's ID (e.g. Hopper-v4)")

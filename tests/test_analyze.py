@@ -95,6 +95,10 @@ def test_checkpoint_evaluations_from_evaluate_lines(tmp_path):
     assert at.tolist() == [100, 200] and mean.tolist() == [3.0, 6.0] and std.tolist() == [1.0, 1.0]
     assert got["policy mean, Hopper-v4"][1].tolist() == [4.0]
     assert analyze.checkpoint_evaluations(str(tmp_path / "none.jsonl"), seed=0) == {}
+    # A sweep's lines carry their grid point: seed 0 of point 1 is not seed 0 of point 0.
+    path.write_text("\n".join([row(0, 100, 1.0, point=0), row(0, 100, 2.0, point=1), row(0, 200, 7.0)]) + "\n")
+    assert analyze.checkpoint_evaluations(str(path), seed=0, point=1)["policy mean, MJX"][1].tolist() == [2.0]
+    assert analyze.checkpoint_evaluations(str(path), seed=0)["policy mean, MJX"][1].tolist() == [7.0]
     path.write_text(lines[0] + "\n" + '{"seed": 0}' + "\n")
     with pytest.raises(ConfigError, match="evaluation.jsonl: line 2 is not an evaluate summary"):
         analyze.checkpoint_evaluations(str(path), seed=0)

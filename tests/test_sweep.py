@@ -72,6 +72,11 @@ def test_grid_points_equal_the_same_points_run_alone(grid_run, tmp_path):
     _, alone_leaves = _final_params(str(tmp_path / "alone"))
     for a, b in zip(grid_leaves, alone_leaves):
         np.testing.assert_allclose(a[2 * point:2 * point + 2], b, rtol=2e-5, atol=1e-7)
+    from imarl_jax import evaluate
+    assert evaluate.batch_label(str(grid_dir), 2 * point + 1) == {"point": point, "grid": g.points[point]}
+    summary = evaluate.evaluate_run(str(grid_dir), 2 * point + 1, episodes=1)  # evaluate names the point
+    assert summary["point"] == point and summary["seed"] == 1 and summary["grid"] == g.points[point]
+    assert evaluate.batch_label(str(tmp_path / "alone"), 1) == {}
 
 
 def test_traced_reward_interval_equals_the_static_one(tmp_path):
