@@ -202,6 +202,7 @@ def run_sweep(config_path: str | None, overrides: Sequence[str], sweeps: Sequenc
             saved = json.load(f)
         data = apply_overrides(read_yaml(os.path.join(out, "base_config.yaml")), overrides)
         grid = saved["grid"]
+        num_seeds = saved.get("seeds", num_seeds)  # a group stopped before it started needs them too
     else:
         data = read_yaml(config_path or DEFAULT_CONFIG)
         grid = sweep.grid_from_config(data.pop("sweep", None))
@@ -212,7 +213,7 @@ def run_sweep(config_path: str | None, overrides: Sequence[str], sweeps: Sequenc
         out = out_dir or os.path.join("runs", name + "_sweep")
     groups = sweep.plan(data, grid)  # validates every grid point before anything compiles
     if not resume:
-        sweep.save_plan(out, groups, grid)
+        sweep.save_plan(out, groups, grid, num_seeds)
         save_config(from_dict(data), os.path.join(out, "base_config.yaml"))
     results = []
     for g in groups:

@@ -108,8 +108,10 @@ def plan(data: dict, grid: dict[str, list]) -> list[Group]:
     return groups
 
 
-def save_plan(run_dir: str, groups: list[Group], grid: dict[str, list]) -> None:
+def save_plan(run_dir: str, groups: list[Group], grid: dict[str, list], num_seeds: int = 1) -> None:
+    """`sweep.json`: the grid, every group and point, and the seeds per point (a resume starts
+    the groups that never ran with as many)."""
     os.makedirs(run_dir, exist_ok=True)
     with open(os.path.join(run_dir, "sweep.json"), "w") as f:
-        json.dump({"grid": grid, "groups": [{"dir": g.name, "static": g.static, "points": g.points}
-                                            for g in groups]}, f, indent=1)
+        json.dump({"grid": grid, "seeds": num_seeds,
+                   "groups": [{"dir": g.name, "static": g.static, "points": g.points} for g in groups]}, f, indent=1)

@@ -2,6 +2,7 @@
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 
@@ -179,13 +180,18 @@ def test_a_stopped_sweep_resumes_every_group(tmp_path):
     path.write_text(yaml.safe_dump(tiny_data("train.total_steps=40", "train.checkpoint_every=40")))
     out = str(tmp_path / "grid")
     axes = ["networks.policy_width=8,16", "vracer.learning_rate=1e-3,1e-4"]  # 2 groups x 2 traced points
-    first = runner.run_sweep(str(path), [], axes, num_seeds=1, out_dir=out, progress=False)
+    first = runner.run_sweep(str(path), [], axes, num_seeds=2, out_dir=out, progress=False)
     assert [g["finished"] for g in first["groups"]] == [True, True]
     before = {g["dir"]: open(os.path.join(g["dir"], "metrics.jsonl")).read() for g in first["groups"]}
-    again = runner.run_sweep(None, ["train.total_steps=80"], [], num_seeds=1, resume=out, progress=False)
+    shutil.rmtree(first["groups"][1]["dir"])  # as if stopped before the second group's program started
+    # No num_seeds: the resume takes the sweep's own (2), also for the group that never ran.
+    again = runner.run_sweep(None, ["train.total_steps=80"], [], resume=out, progress=False)
     assert [g["dir"] for g in again["groups"]] == [g["dir"] for g in first["groups"]]
     for g in again["groups"]:
         assert checkpoint.latest_step(g["dir"]) == 80
+        assert json.load(open(os.path.join(g["dir"], "seeds.json"))) == [0, 1, 0, 1]
         rows = [json.loads(line) for line in open(os.path.join(g["dir"], "metrics.jsonl"))]
-        assert sorted((r["point"], r["env_steps"]) for r in rows) == [(0, 40), (0, 80), (1, 40), (1, 80)]
-        assert open(os.path.join(g["dir"], "metrics.jsonl")).read().startswith(before[g["dir"]])  # continued
+        assert sorted((r["point"], r["seed"], r["env_steps"]) for r in rows) == [
+            (p, s, t) for p in (0, 1) for s in (0, 1) for t in (40, 80)]
+    assert open(os.path.join(again["groups"][0]["dir"], "metrics.jsonl")).read().startswith(
+        before[again["groups"][0]["dir"]])  # continued, not restarted
