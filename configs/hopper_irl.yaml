@@ -43,3 +43,4 @@ gcl:
   background_size: 512
   pooling: full
   learning_rate: 1.0e-4
+  weight_temperature: 1000   # as the runs in docs/RESULTS.md; 1 (exact, SPEC 5) had an ESS ~1 on the swarm
