@@ -53,6 +53,7 @@ gcl:
   pooling: full
   learning_rate: 0.0001
   weight_temperature: 1000.0
+  weight_decay: 0.0
   adam_b1: 0.9
   adam_b2: 0.999
   adam_eps: 1.0e-08
