@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Hopper IRL with and without reward weight decay, one program (carry .whl; run from the
 # repository root; BUDGET seconds of script time, default 540): `--sweep gcl.weight_decay=0,10,100`
-# x 2 seeds = 6 runs vmapped, tempered weights 1000 as the CPU runs in docs/RESULTS.md, stopping
+# x 2 seeds = 6 runs vmapped, tempered weights 1000 (the config's, as the CPU runs in docs/RESULTS.md), stopping
 # at the time limit with a checkpoint. Continue while the machine is warm with
 # `bash benchmarks/device/resume.sh runs/hopper_decay`. The light run directory (no checkpoints)
 # comes back as $OUT/hopper_decay.tar: unpack it under runs/ and run `python -m imarl_jax.evaluate
@@ -17,7 +17,7 @@ python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upg
 echo "--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL" > .best_xla_flags
 LEFT=$(( BUDGET - ($(date +%s) - T0) - 60 ))
 XLA_FLAGS="$(cat .best_xla_flags)" XLA_PYTHON_CLIENT_MEM_FRACTION=0.9 timeout $(( LEFT + 50 )) \
-  python -m imarl_jax.train --config configs/hopper_irl.yaml --set gcl.weight_temperature=1000 \
+  python -m imarl_jax.train --config configs/hopper_irl.yaml \
   --set train.checkpoint_every=256000 --sweep gcl.weight_decay=0,10,100 --seeds 2 --no-progress \
   --time-limit $LEFT --out runs/hopper_decay > $OUT/hopper_decay.log 2>&1
 bash benchmarks/device/light.sh runs/hopper_decay hopper_decay
