@@ -11,9 +11,12 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import contextlib
 import math
 import os
+import signal
 import sys
+import threading
 import time
 from typing import Any, Sequence
 
@@ -48,6 +51,38 @@ def _finite(tree) -> bool:
 
 class NonFiniteError(RuntimeError):
     pass
+
+
+@contextlib.contextmanager
+def stop_requests(echo=print):
+    """SIGINT (Ctrl-C) and SIGTERM (a scheduler's pre-emption) ask the host loop to stop after
+    the chunk in flight, with a checkpoint, instead of killing it: a jitted chunk cannot be
+    interrupted, and dying in it loses everything since the last checkpoint. A second signal
+    restores the previous handling and re-raises it. Yields a dict whose "signal" is the name of
+    the first signal received (None until then); outside the main thread it installs nothing."""
+    request: dict[str, Any] = {"signal": None}
+    if threading.current_thread() is not threading.main_thread():
+        yield request
+        return
+    previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+
+    def handler(signum, frame):
+        if request["signal"] is not None:  # the second one: stop waiting
+            for sig, old in previous.items():
+                signal.signal(sig, old)
+            signal.raise_signal(signum)
+            return
+        request["signal"] = signal.Signals(signum).name
+        echo(f"{request['signal']}: stopping after the chunk in flight, with a checkpoint "
+             "(send it again to stop at once, losing the work since the last checkpoint)")
+
+    for sig in previous:
+        signal.signal(sig, handler)
+    try:
+        yield request
+    finally:
+        for sig, old in previous.items():
+            signal.signal(sig, old)
 
 
 def _fetch(tree):
@@ -90,8 +125,9 @@ def run(config: Config, out_dir: str, num_seeds: int = 1, resume: bool = False, 
     """Train (or resume) a run directory; returns the summary dict that is also written to disk.
 
     With `time_limit_s` the run stops after the first chunk that ends past the limit, with a
-    checkpoint, so that `--resume` continues it (jobs with a wall-clock allowance). `points` and
-    their `point_configs` (from `sweep.plan`) make a grid of traced hyper-parameters: the batch
+    checkpoint, so that `--resume` continues it (jobs with a wall-clock allowance); so does a
+    SIGINT or SIGTERM (`stop_requests`); the summary's "stopped_by" says which. `points` and their
+    `point_configs` (from `sweep.plan`) make a grid of traced hyper-parameters: the batch
     axis is then grid point x seed (point-major) and every metric row carries its point. The batch
     axis is sharded over all visible devices when it divides evenly."""
     from imarl_jax import checkpoint, metrics as metrics_lib
@@ -150,37 +186,42 @@ def run(config: Config, out_dir: str, num_seeds: int = 1, resume: bool = False, 
     last_checkpoint = done_iterations * e
     last_good = checkpoint.latest_step(out_dir)
     summary_rows: list[dict] = []
-    while done_iterations < total_iterations:
-        n = min(chunk, total_iterations - done_iterations)
-        if n not in advances:
-            advances[n] = make_advance(trainer, n)
-        state, chunk_metrics = advances[n](state, hp, jnp.int32(done_iterations), demos)
-        chunk_metrics = _fetch(chunk_metrics)
-        done_iterations += n
-        env_steps = done_iterations * e
-        rows = logger.log(chunk_metrics, wall_time=wall_before + time.time() - start_wall)
-        summary_rows = [{k: v for k, v in r.items() if k != "episodes_detail"} for r in rows]
-        bar.update(n * e)
-        bar.set_postfix(metrics_lib.postfix(rows))
-        bad = _non_finite(state, rows)
-        if bad:
-            bar.close()
-            logger.close()
-            where = f"checkpoint at step {last_good}" if last_good is not None else "no checkpoint yet"
-            raise NonFiniteError(f"NaN or infinity in the {bad} at env step {env_steps}; training stopped; "
-                                 f"last good {where} in {os.path.join(out_dir, 'checkpoints')}")
-        out_of_time = time_limit_s is not None and time.time() - start_wall > time_limit_s
-        if (env_steps - last_checkpoint >= tc.checkpoint_every or done_iterations >= total_iterations
-                or out_of_time):
-            checkpoint.save(out_dir, state, env_steps, keep=tc.keep_checkpoints)
-            checkpoint.save_export(out_dir, state, env_steps, seeds)
-            last_checkpoint, last_good = env_steps, env_steps
-        if out_of_time:
-            break
+    stopped_by = None
+    with stop_requests(lambda message: print("\n" + message, file=sys.stderr, flush=True)) as request:
+        while done_iterations < total_iterations:
+            n = min(chunk, total_iterations - done_iterations)
+            if n not in advances:
+                advances[n] = make_advance(trainer, n)
+            state, chunk_metrics = advances[n](state, hp, jnp.int32(done_iterations), demos)
+            chunk_metrics = _fetch(chunk_metrics)
+            done_iterations += n
+            env_steps = done_iterations * e
+            rows = logger.log(chunk_metrics, wall_time=wall_before + time.time() - start_wall)
+            summary_rows = [{k: v for k, v in r.items() if k != "episodes_detail"} for r in rows]
+            bar.update(n * e)
+            bar.set_postfix(metrics_lib.postfix(rows))
+            bad = _non_finite(state, rows)
+            if bad:
+                bar.close()
+                logger.close()
+                where = f"checkpoint at step {last_good}" if last_good is not None else "no checkpoint yet"
+                raise NonFiniteError(f"NaN or infinity in the {bad} at env step {env_steps}; training stopped; "
+                                     f"last good {where} in {os.path.join(out_dir, 'checkpoints')}")
+            if time_limit_s is not None and time.time() - start_wall > time_limit_s:
+                stopped_by = stopped_by or "time limit"
+            stopped_by = request["signal"] or stopped_by
+            stopping = stopped_by is not None
+            if (env_steps - last_checkpoint >= tc.checkpoint_every or done_iterations >= total_iterations
+                    or stopping):
+                checkpoint.save(out_dir, state, env_steps, keep=tc.keep_checkpoints)
+                checkpoint.save_export(out_dir, state, env_steps, seeds)
+                last_checkpoint, last_good = env_steps, env_steps
+            if stopping:
+                break
     bar.close()
     logger.close()
     summary = {"run_dir": out_dir, "seeds": seeds, "env_steps": int(done_iterations * e),
-               "finished": done_iterations >= total_iterations,
+               "finished": done_iterations >= total_iterations, "stopped_by": stopped_by,
                "wall_time_s": time.time() - start_wall, "backend": jax.default_backend(),
                "device": getattr(jax.devices()[0], "device_kind", "cpu"),
                "final": summary_rows, "checkpoint": checkpoint.latest_step(out_dir)}
@@ -225,5 +266,7 @@ def run_sweep(config_path: str | None, overrides: Sequence[str], sweeps: Sequenc
                       progress=progress, time_limit_s=time_limit_s,
                       points=g.points, point_configs=g.point_configs)
         results.append({"dir": group_dir, "static": g.static, "finished": summary["finished"],
-                        "wall_time_s": round(summary["wall_time_s"], 1)})
+                        "stopped_by": summary["stopped_by"], "wall_time_s": round(summary["wall_time_s"], 1)})
+        if summary["stopped_by"] not in (None, "time limit"):  # a signal stops the whole grid
+            break
     return {"run_dir": out, "groups": results}

@@ -25,6 +25,7 @@ import dataclasses
 import json
 import math
 import os
+import signal
 import sys
 from typing import Any, Sequence
 
@@ -573,8 +574,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     from imarl_jax.config import read_yaml
     in_file = not args.resume and "sweep" in read_yaml(args.config or DEFAULT_CONFIG)
     if args.sweep or in_file or (args.resume and os.path.exists(os.path.join(args.resume, "sweep.json"))):
-        print(json.dumps(runner.run_sweep(args.config, args.set, args.sweep, args.seeds, args.out, args.resume,
-                                          False if args.no_progress else None, args.time_limit)))
+        result = runner.run_sweep(args.config, args.set, args.sweep, args.seeds, args.out, args.resume,
+                                  False if args.no_progress else None, args.time_limit)
+        print(json.dumps(result))
+        _exit_if_signalled([g["stopped_by"] for g in result["groups"]])
         return
     if args.seeds < 1:
         raise ConfigError(f"--seeds: {args.seeds} is out of range; must be >= 1")
@@ -596,12 +599,22 @@ def main(argv: Sequence[str] | None = None) -> None:
     last = summary["final"]
     fields = ["episode_return", "rotation", "demo_return", "background_return"]
     reached = {k: [r.get(k) for r in last] for k in fields if last and k in last[0]}
-    state_word = "finished" if summary["finished"] else "stopped at the time limit (continue with --resume)"
+    state_word = ("finished" if summary["finished"] else
+                  f"stopped by {summary['stopped_by'] or 'the time limit'} (continue with --resume {out})")
     print(f"{state_word}: {summary['env_steps']} environment steps in {summary['wall_time_s']:.0f} s; last interval "
           + ", ".join(f"{k} {_fmt(v)}" for k, v in reached.items())
           + f"\nfiles: {out}/ (config.yaml, metrics.jsonl, summary.json, export.npz, checkpoints/)", file=sys.stderr)
     print(json.dumps({"run_dir": out, "env_steps": summary["env_steps"], "finished": summary["finished"],
                       "wall_time_s": round(summary["wall_time_s"], 1), **reached}))
+    _exit_if_signalled([summary["stopped_by"]])
+
+
+def _exit_if_signalled(stopped_by) -> None:
+    """Exit 128 + signal number (the shell's convention) after a clean stop on SIGINT / SIGTERM,
+    so that scripts and schedulers see an unfinished run."""
+    for reason in stopped_by:
+        if reason and reason != "time limit":
+            raise SystemExit(128 + int(signal.Signals[reason]))
 
 
 def _fmt(values) -> str:

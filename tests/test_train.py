@@ -4,8 +4,10 @@ import json
 import os
 import re
 import shutil
+import signal
 import subprocess
 import sys
+import time
 
 import jax
 import jax.numpy as jnp
@@ -246,3 +248,24 @@ def test_cli_bad_input_exits_2_with_one_line(args, message):
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and message in lines[0] and "Traceback" not in proc.stderr
+
+
+def test_sigint_stops_after_the_chunk_with_a_checkpoint(tmp_path):
+    # Ctrl-C (or a scheduler's SIGTERM) in a long run: the chunk in flight ends, a checkpoint is
+    # written, the run says how to go on and exits 130; nothing since the last interval is lost.
+    config_path, out = tmp_path / "long.yaml", tmp_path / "run"
+    cfg.save_config(tiny_config("train.total_steps=1000000", "train.checkpoint_every=1000000"), str(config_path))
+    proc = subprocess.Popen([sys.executable, "-m", "imarl_jax.train", "--config", str(config_path), "--out", str(out),
+                             "--no-progress"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    metrics, deadline = out / "metrics.jsonl", time.time() + 300
+    while not (metrics.exists() and metrics.read_text().strip()):
+        assert proc.poll() is None and time.time() < deadline, proc.communicate()[1]
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGINT)
+    _, stderr = proc.communicate(timeout=300)
+    assert proc.returncode == 130 and "Traceback" not in stderr, stderr
+    summary = json.load(open(out / "summary.json"))
+    assert summary["stopped_by"] == "SIGINT" and not summary["finished"]
+    assert 0 < summary["env_steps"] == checkpoint.latest_step(str(out)) < 1000000
+    assert f"stopped by SIGINT (continue with --resume {out})" in stderr
