@@ -31,16 +31,21 @@ SENSITIVITY_TIMES = (1, 10, 500)
 REWARD_TIME = 500
 
 
-def episode_series(rows: list[dict], seed: int, key: str) -> tuple[np.ndarray, np.ndarray]:
-    """(end step, value) of every logged episode of one seed; interval means for runs whose
-    metrics predate per-episode records."""
-    mine = [r for r in rows if r["seed"] == seed]
+def episode_series(rows: list[dict], seed: int, key: str, point: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(end step, value) of every logged episode of one seed (of grid point `point` in a sweep's
+    run: its seeds repeat in every point); interval means for runs whose metrics predate
+    per-episode records."""
+    mine = [r for r in rows if r["seed"] == seed and r.get("point") == point]
     if mine and "episodes_detail" in mine[0]:
         steps = [s for r in mine for s in r["episodes_detail"]["end_step"]]
         values = [v for r in mine for v in r["episodes_detail"].get(key, [])]
         return np.asarray(steps[:len(values)], np.float64), np.asarray(values, np.float64)
     kept = [(r["env_steps"], r[key]) for r in mine if r.get(key) is not None]
     return np.asarray([k[0] for k in kept], np.float64), np.asarray([k[1] for k in kept], np.float64)
+
+
+def _grid_text(grid: dict) -> str:
+    return ", ".join(f"{k.split('.')[-1]} {v}" for k, v in grid.items())
 
 
 def first_crossing(steps: np.ndarray, values: np.ndarray, threshold: float, window: int = 100) -> float | None:
@@ -141,17 +146,22 @@ def analyze(run_dir: str, seed: int = 0, out: str | None = None, episodes: int =
         plots.plt.close(fig)
         figures[name] = path
 
+    # Every batch element: a seed, or in a sweep's run a (grid point, seed).
+    elements = [(i, s, evaluate.batch_label(run_dir, i)) for i, s in enumerate(seeds)]
+    name = lambda s, b: (f"{_grid_text(b['grid'])}, seed {s}" if b else f"seed {s}")  # noqa: E731
+
     # Training curves of every seed.
     for key, label in (("return", "environment return"), ("rotation", "time-averaged rotation")):
         if key == "rotation" and not swarm_env:
             continue
-        curves = {f"seed {s}": episode_series(rows, s, key) for s in seeds}
+        curves = {name(s, b): episode_series(rows, s, key, b.get("point")) for _, s, b in elements}
         save(f"training_{key}", plots.training_curves(curves, label, f"Training episodes: {label}"))
     if config.gcl.enabled:
         curves = {}
-        for s in seeds:
-            mine = [r for r in rows if r["seed"] == s and r.get("demo_return") is not None]
-            curves[f"seed {s}"] = (np.asarray([r["env_steps"] for r in mine]),
+        for _, s, b in elements:
+            mine = [r for r in rows if r["seed"] == s and r.get("point") == b.get("point")
+                    and r.get("demo_return") is not None]
+            curves[name(s, b)] = (np.asarray([r["env_steps"] for r in mine]),
                                    np.asarray([r["demo_return"] for r in mine]),
                                    np.asarray([r["background_return"] for r in mine]))
         save("demo_vs_background", plots.demo_vs_background(curves))
@@ -161,10 +171,12 @@ def analyze(run_dir: str, seed: int = 0, out: str | None = None, episodes: int =
         from imarl_jax import reward as reward_lib
         model = reward_lib.load(run_dir, seed)
 
-    numbers: dict = {"run": run_dir, "seed": seeds[seed], "env_steps": int(np.asarray(export["env_steps"])[seed])}
+    numbers: dict = {"run": run_dir, "seed": seeds[seed], **elements[seed][2],
+                     "env_steps": int(np.asarray(export["env_steps"])[seed])}
     if swarm_env:  # the paper's milestone: running median of training-episode rotation above 0.8
         numbers["steps_to_rotation_median_0.8"] = {
-            str(s): first_crossing(*episode_series(rows, s, "rotation"), 0.8) for s in seeds}
+            name(s, b): first_crossing(*episode_series(rows, s, "rotation", b.get("point")), 0.8)
+            for _, s, b in elements}
     learned = jax.device_get(evaluate.rollout_policy(trainer, params, scaler, jax.random.PRNGKey(7), episodes,
                                                      record=True))
     numbers["evaluation"] = evaluate.summarise(learned)
@@ -199,8 +211,10 @@ def analyze(run_dir: str, seed: int = 0, out: str | None = None, episodes: int =
             save("reward_per_fish", plots.per_fish_reward(per_fish, t))
             numbers["reward_per_fish_t"] = {"t": t, "mean": float(per_fish.mean()), "std": float(per_fish.std())}
     elif config.gcl.enabled:
-        steps, returns = episode_series(rows, seeds[seed], "return")
-        mine = [r for r in rows if r["seed"] == seeds[seed] and r.get("background_return") is not None]
+        point = elements[seed][2].get("point")
+        steps, returns = episode_series(rows, seeds[seed], "return", point)
+        mine = [r for r in rows if r["seed"] == seeds[seed] and r.get("point") == point
+                and r.get("background_return") is not None]
         learned_return = np.interp(steps, [r["env_steps"] for r in mine], [r["background_return"] for r in mine]) \
             if mine else None
         expert = None
@@ -208,8 +222,7 @@ def analyze(run_dir: str, seed: int = 0, out: str | None = None, episodes: int =
             from imarl_jax import demos as demos_lib
             d = demos_lib.load(config.gcl.demos)
             expert = float(d.rewards.sum(axis=1).mean())
-        evaluations = checkpoint_evaluations(os.path.join(run_dir, "evaluation.jsonl"), seeds[seed],
-                                             evaluate.batch_label(run_dir, seed).get("point"))
+        evaluations = checkpoint_evaluations(os.path.join(run_dir, "evaluation.jsonl"), seeds[seed], point)
         if evaluations:
             numbers["checkpoint_evaluations"] = {k: {"env_steps": v[0].tolist(), "return_mean": v[1].tolist()}
                                                  for k, v in evaluations.items()}
@@ -295,7 +308,14 @@ def main(argv: Sequence[str] | None = None) -> None:
         raise ConfigError("--episodes: must be >= 1")
     if os.path.exists(os.path.join(args.run, "sweep.json")):
         result = analyze_sweep(args.run, args.out)
-        print(json.dumps({"sweep": result["numbers"], "figures": sorted(result["figures"].values())}))
+        swept = {"sweep": result["numbers"], "figures": sorted(result["figures"].values())}
+        if not os.path.exists(os.path.join(args.run, "metrics.jsonl")):
+            print(json.dumps(swept))
+            return
+        # A grid of traced values only is one program whose run directory is the sweep's own:
+        # it gets the full report as well, every grid point x seed a panel.
+        result = analyze(args.run, args.seed, args.out, args.episodes, animation=not args.no_animation)
+        print(json.dumps({**swept, "report": result["report"], "figures": swept["figures"] + sorted(result["figures"])}))
         return
     result = analyze(args.run, args.seed, args.out, args.episodes, animation=not args.no_animation)
     print(json.dumps({"report": result["report"], "figures": sorted(result["figures"])}))

@@ -195,3 +195,19 @@ def test_a_stopped_sweep_resumes_every_group(tmp_path):
             (p, s, t) for p in (0, 1) for s in (0, 1) for t in (40, 80)]
     assert open(os.path.join(again["groups"][0]["dir"], "metrics.jsonl")).read().startswith(
         before[again["groups"][0]["dir"]])  # continued, not restarted
+
+
+def test_analyze_keeps_grid_points_apart(grid_run, tmp_path):
+    """A grid run's seeds repeat in every point: its curves, milestones and report are per
+    (point, seed), never a mix of points under one seed."""
+    from imarl_jax import analyze, metrics
+    _, out = grid_run
+    rows = metrics.read(str(out))
+    per_point = [analyze.episode_series(rows, 0, "rotation", point=p)[0] for p in range(4)]
+    assert len({len(s) for s in per_point}) == 1 and len(per_point[0]) > 0
+    assert all(np.all(np.diff(s) >= 0) for s in per_point)  # one point's episodes, in order
+    result = analyze.analyze(str(out), seed=5, out=str(tmp_path / "report"), episodes=1, animation=False)
+    numbers = json.load(open(result["numbers"]))
+    assert (numbers["point"], numbers["seed"]) == (2, 1)
+    assert len(numbers["steps_to_rotation_median_0.8"]) == 8
+    assert "learning_rate 0.001, beta 0.3, seed 1" in numbers["steps_to_rotation_median_0.8"]
