@@ -39,7 +39,8 @@ gcl:
   demo_episodes: 50
   demo_min_rotation: 0.8
   reward_input: state        # as the reference
-  reward_every: 10000        # SPEC 5 (reference: 5000)
+  reward_every: 10000        # SPEC 5 (reference: 5000); 1000 turned 4 of 4 seeds towards
+                             # milling by 1 M steps, 10000 gave a school (RESULTS, session 11)
   demo_batch: 16
   background_batch: 16
   background_size: 512       # 20 episodes of 25 agent-trajectories
