@@ -77,7 +77,8 @@ def test_normal_kl_and_log_prob():
 def test_squashed_normal_density_integrates_to_one_and_samples_in_box():
     m, s = 0.3, 0.7
     f = lambda a: float(np.exp(dist.log_prob("squashed_normal", jnp.asarray([a], jnp.float32), jnp.asarray([m]), jnp.asarray([s]), -2.0, 3.0)))  # noqa: E731
-    total = integrate.quad(f, -2.0 + 1e-7, 3.0 - 1e-7, limit=200)[0]
+    # The integrand is float32: ask quad for what float32 can give (its default 1.5e-8 warns of roundoff).
+    total = integrate.quad(f, -2.0 + 1e-7, 3.0 - 1e-7, limit=200, epsabs=1e-6, epsrel=1e-6)[0]
     assert total == pytest.approx(1.0, abs=2e-3)
     x = dist.sample("squashed_normal", jax.random.PRNGKey(0), jnp.full((1000, 1), 5.0), jnp.ones((1000, 1)), -2.0, 3.0)
     assert float(x.min()) >= -2.0 and float(x.max()) <= 3.0
