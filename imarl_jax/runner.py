@@ -59,7 +59,9 @@ def stop_requests(echo=print):
     the chunk in flight, with a checkpoint, instead of killing it: a jitted chunk cannot be
     interrupted, and dying in it loses everything since the last checkpoint. A second signal
     restores the previous handling and re-raises it. Yields a dict whose "signal" is the name of
-    the first signal received (None until then); outside the main thread it installs nothing."""
+    the first signal received (None until then); outside the main thread it installs nothing.
+    A multi-host run needs the signal in every process (as schedulers send it), or the others
+    wait for the stopped one in their next collective."""
     request: dict[str, Any] = {"signal": None}
     if threading.current_thread() is not threading.main_thread():
         yield request
