@@ -9,9 +9,9 @@ iteration, chunks) is `imarl_jax.train`; this module is the host loop around its
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
-import contextlib
 import math
 import os
 import signal
@@ -51,6 +51,9 @@ def _finite(tree) -> bool:
 
 class NonFiniteError(RuntimeError):
     pass
+
+
+TIME_LIMIT = "time limit"  # a summary's "stopped_by" besides a signal's name
 
 
 @contextlib.contextmanager
@@ -209,9 +212,10 @@ def run(config: Config, out_dir: str, num_seeds: int = 1, resume: bool = False, 
                 where = f"checkpoint at step {last_good}" if last_good is not None else "no checkpoint yet"
                 raise NonFiniteError(f"NaN or infinity in the {bad} at env step {env_steps}; training stopped; "
                                      f"last good {where} in {os.path.join(out_dir, 'checkpoints')}")
-            if time_limit_s is not None and time.time() - start_wall > time_limit_s:
-                stopped_by = stopped_by or "time limit"
-            stopped_by = request["signal"] or stopped_by
+            if request["signal"]:
+                stopped_by = request["signal"]
+            elif time_limit_s is not None and time.time() - start_wall > time_limit_s:
+                stopped_by = TIME_LIMIT
             stopping = stopped_by is not None
             if (env_steps - last_checkpoint >= tc.checkpoint_every or done_iterations >= total_iterations
                     or stopping):
@@ -269,6 +273,6 @@ def run_sweep(config_path: str | None, overrides: Sequence[str], sweeps: Sequenc
                       points=g.points, point_configs=g.point_configs)
         results.append({"dir": group_dir, "static": g.static, "finished": summary["finished"],
                         "stopped_by": summary["stopped_by"], "wall_time_s": round(summary["wall_time_s"], 1)})
-        if summary["stopped_by"] not in (None, "time limit"):  # a signal stops the whole grid
+        if summary["stopped_by"] not in (None, TIME_LIMIT):  # a signal stops the whole grid
             break
     return {"run_dir": out, "groups": results}

@@ -613,7 +613,8 @@ def _exit_if_signalled(stopped_by) -> None:
     """Exit 128 + signal number (the shell's convention) after a clean stop on SIGINT / SIGTERM,
     so that scripts and schedulers see an unfinished run."""
     for reason in stopped_by:
-        if reason and reason != "time limit":
+        from imarl_jax import runner
+        if reason and reason != runner.TIME_LIMIT:
             raise SystemExit(128 + int(signal.Signals[reason]))
 
 
