@@ -180,9 +180,13 @@ def _perception(positions: jax.Array, headings: jax.Array, zone: Zone):
     return unit, repel, orient, attract
 
 
-def desired_direction(positions: jax.Array, headings: jax.Array, zone: Zone) -> jax.Array:
-    """Zone-model desired direction before noise (SPEC section 1, steps 1 to 3)."""
+def desired_direction(positions: jax.Array, headings: jax.Array, zone: Zone,
+                      mask: jax.Array | None = None) -> jax.Array:
+    """Zone-model desired direction before noise (SPEC section 1, steps 1 to 3). `mask` [N, N]
+    (i perceives j) restricts whom each fish reacts to, e.g. to its k nearest (analysis only)."""
     unit, repel, orient, attract = _perception(positions, headings, zone)
+    if mask is not None:
+        repel, orient, attract = repel & mask, orient & mask, attract & mask
     d_repel = -jnp.einsum("ij,ijk->ik", repel.astype(unit.dtype), unit)
     o = normalise(jnp.einsum("ij,jk->ik", orient.astype(unit.dtype), headings))
     a = normalise(jnp.einsum("ij,ijk->ik", attract.astype(unit.dtype), unit))
@@ -242,6 +246,23 @@ def turn_towards(headings: jax.Array, desired: jax.Array, max_turn: float) -> ja
     return normalise(jnp.where(within, desired, turned))
 
 
+def _neighbour_ranks(positions: jax.Array):
+    """Displacements x_j - x_i per coordinate [N, N] and the rank of j among i's neighbours
+    (0: nearest; ties by index; self last)."""
+    n = positions.shape[0]
+    x, y, z = positions[:, 0], positions[:, 1], positions[:, 2]
+    dx, dy, dz = x[None, :] - x[:, None], y[None, :] - y[:, None], z[None, :] - z[:, None]
+    d2 = jnp.where(jnp.eye(n, dtype=bool), jnp.inf, dx * dx + dy * dy + dz * dz)
+    order = jnp.arange(n)
+    nearer = (d2[:, None, :] < d2[:, :, None]) | ((d2[:, None, :] == d2[:, :, None]) & (order[None, None, :] < order[None, :, None]))
+    return dx, dy, dz, jnp.sum(nearer, axis=-1)
+
+
+def nearest_mask(positions: jax.Array, k: int) -> jax.Array:
+    """[N, N] bool: j is one of the k nearest neighbours of i (the observation's neighbours)."""
+    return _neighbour_ranks(positions)[3] < k
+
+
 def nearest_neighbour_features(positions: jax.Array, headings: jax.Array, k: int,
                                attraction_radius: jax.Array) -> jax.Array:
     """The swarm observation [N, 5 k], feature-major (SPEC section 2).
@@ -251,13 +272,8 @@ def nearest_neighbour_features(positions: jax.Array, headings: jax.Array, k: int
     times faster than `lax.top_k` plus gathers on [N, N, 3] arrays, and it is tiny on a GPU.
     """
     n = positions.shape[0]
-    x, y, z = positions[:, 0], positions[:, 1], positions[:, 2]
-    dx, dy, dz = x[None, :] - x[:, None], y[None, :] - y[:, None], z[None, :] - z[:, None]
-    eye = jnp.eye(n, dtype=bool)
-    d2 = jnp.where(eye, jnp.inf, dx * dx + dy * dy + dz * dz)
+    dx, dy, dz, rank = _neighbour_ranks(positions)
     order = jnp.arange(n)
-    nearer = (d2[:, None, :] < d2[:, :, None]) | ((d2[:, None, :] == d2[:, :, None]) & (order[None, None, :] < order[None, :, None]))
-    rank = jnp.sum(nearer, axis=-1)                                      # [N, N]: rank of j for fish i
     pick = rank[:, :, None] == jnp.arange(k)                             # [N, N(j), k] one-hot
     idx = jnp.sum(jnp.where(pick, order[None, :, None], 0), axis=1)      # [N, k] neighbour index
     gather = lambda v: jnp.take_along_axis(v, idx, axis=1)  # noqa: E731
@@ -373,10 +389,12 @@ class SwarmEnv:
                                           self.zone.attraction)
 
     # -- the expert
-    def expert_heading(self, state: SwarmState, key: jax.Array, zone: Zone | None = None) -> jax.Array:
-        """The zone model's next headings (noise included, turn limited), before any action box."""
+    def expert_heading(self, state: SwarmState, key: jax.Array, zone: Zone | None = None,
+                       mask: jax.Array | None = None) -> jax.Array:
+        """The zone model's next headings (noise included, turn limited), before any action box;
+        `mask` as in `desired_direction`."""
         zone = self.zone if zone is None else zone
-        desired = desired_direction(state.positions, state.headings, zone)
+        desired = desired_direction(state.positions, state.headings, zone, mask)
         if self.params.noise != "none":
             n = self.params.num_fish
             if self.params.noise == "von_mises":
@@ -386,31 +404,37 @@ class SwarmEnv:
             desired = from_spherical(polar_angle(desired) + noise[:, 0], azimuth(desired) + noise[:, 1])
         return turn_towards(state.headings, desired, math.radians(self.params.max_turn_deg))
 
-    def expert_action(self, state: SwarmState, key: jax.Array, zone: Zone | None = None) -> jax.Array:
+    def expert_action(self, state: SwarmState, key: jax.Array, zone: Zone | None = None,
+                      mask: jax.Array | None = None) -> jax.Array:
         """[N, 2] (delta phi, delta theta) that turns each heading into the zone model's next one.
 
         Not clipped: `transition` with it is the zone model itself; `step` (which clips) with it
         reproduces the expert's next heading wherever the action lies inside the box."""
-        new = self.expert_heading(state, key, zone)
+        new = self.expert_heading(state, key, zone, mask)
         return heading_change_to_action(state.headings, new)
 
-    def expert_step(self, state: SwarmState, key: jax.Array, zone: Zone | None = None):
+    def expert_step(self, state: SwarmState, key: jax.Array, zone: Zone | None = None,
+                    mask: jax.Array | None = None):
         """One zone-model step: returns (action, transition outputs...)."""
-        action = self.expert_action(state, key, zone)
+        action = self.expert_action(state, key, zone, mask)
         return (action,) + self.transition(state, action)
 
 
-def rollout_expert(env: SwarmEnv, key: jax.Array, zone: Zone | None = None, record: bool = True):
+def rollout_expert(env: SwarmEnv, key: jax.Array, zone: Zone | None = None, record: bool = True,
+                   nearest: int | None = None):
     """Simulate one zone-model episode; returns a dict of per-step arrays ([T, N, ...] and [T]).
 
-    With `record=False` only rotation and polarization come back (cheap, for CMA-ES).
+    With `record=False` only rotation and polarization come back (cheap, for CMA-ES). With
+    `nearest` each fish reacts only to its `nearest` nearest neighbours (those the observation
+    shows), not to every fish it perceives: an analysis variant, not the demonstrator.
     """
     k_reset, k_run = jax.random.split(key)
     state, obs = env.reset(k_reset)
 
     def one_step(carry, k):
         state, obs = carry
-        action, new, new_obs, reward, _, _, _ = env.expert_step(state, k, zone)
+        mask = None if nearest is None else nearest_mask(state.positions, nearest)
+        action, new, new_obs, reward, _, _, _ = env.expert_step(state, k, zone, mask)
         # Everything recorded at index t describes the state s_t that obs[t] observes.
         out = {"rotation": rotation(state.positions, state.headings),
                "polarization": polarization(state.headings)}

@@ -50,3 +50,17 @@ def test_saved_config_round_trips(tmp_path):
     path = str(tmp_path / "config.yaml")
     cfg.save_config(c, path)
     assert cfg.load_config(path) == c
+
+
+def test_every_shipped_config_validates():
+    import glob
+    import os
+    root = os.path.join(os.path.dirname(__file__), "..", "configs")
+    paths = sorted(glob.glob(os.path.join(root, "*.yaml")))
+    assert len(paths) >= 10
+    from imarl_jax import sweep
+    for path in paths:
+        data = cfg.read_yaml(path)
+        grid = sweep.grid_from_config(data.pop("sweep", None))
+        groups = sweep.plan(data, grid)  # validates every grid point (one point without a sweep)
+        assert groups and all(g.config.train.total_steps >= 1 for g in groups), path

@@ -103,6 +103,42 @@ def test_orientation_only_and_no_neighbours():
     np.testing.assert_allclose(d[2], [0, 0, 1], atol=1e-6)
 
 
+def test_perception_mask_restricts_whom_a_fish_reacts_to():
+    # Fish 0 sees an orientation neighbour (1, heading +y) and an attractor far along +z (2).
+    positions, headings = [[0, 0, 0], [1.5, 0, 0], [0, 0, 10]], [[1, 0, 0], [0, 1, 0], [1, 0, 0]]
+    s = state_of(positions, headings)
+    full = np.asarray(swarm.desired_direction(s.positions, s.headings, ZONE))
+    everyone = np.asarray(swarm.desired_direction(s.positions, s.headings, ZONE, jnp.ones((3, 3), bool)))
+    np.testing.assert_array_equal(full, everyone)
+    # Only the nearest neighbour perceived: fish 0 follows fish 1's heading and ignores fish 2.
+    nearest = swarm.nearest_mask(s.positions, 1)
+    np.testing.assert_array_equal(np.asarray(nearest[0]), [False, True, False])
+    only = np.asarray(swarm.desired_direction(s.positions, s.headings, ZONE, nearest))
+    np.testing.assert_allclose(only[0], [0, 1, 0], atol=1e-6)
+    assert not np.allclose(full[0], only[0], atol=1e-3)
+
+
+def test_nearest_mask_picks_the_observed_neighbours():
+    env = envs.make("swarm")
+    state, _ = env.reset(jax.random.PRNGKey(5))
+    mask = np.asarray(swarm.nearest_mask(state.positions, 7))
+    x = np.asarray(state.positions, np.float64)
+    d = np.linalg.norm(x[:, None] - x[None], axis=-1) + np.diag(np.full(len(x), np.inf))
+    expected = np.zeros_like(mask)
+    np.put_along_axis(expected, np.argsort(d, axis=1)[:, :7], True, axis=1)
+    np.testing.assert_array_equal(mask, expected)
+    # The observation's distance kernel is that of exactly these neighbours, nearest first.
+    width = 0.33 * 17.6
+    kernel = np.exp(-0.5 * (np.sort(d, axis=1)[:, :7] / width) ** 2) / np.sqrt(2 * np.pi * width ** 2)
+    np.testing.assert_allclose(np.asarray(env.observe(state))[:, :7], kernel, rtol=1e-4)
+    # Seeing the N - 1 nearest is seeing everyone: the restricted expert is the expert.
+    small = envs.make("swarm", episode_length=50)
+    key = jax.random.PRNGKey(6)
+    everyone = swarm.rollout_expert(small, key, record=False)["rotation"]
+    nearest_all = swarm.rollout_expert(small, key, record=False, nearest=24)["rotation"]
+    np.testing.assert_array_equal(np.asarray(everyone), np.asarray(nearest_all))
+
+
 def test_turn_is_limited_and_handles_antiparallel():
     u = jnp.asarray([[1.0, 0, 0], [1.0, 0, 0], [0, 0, 1.0]])
     d = jnp.asarray([[0, 1.0, 0], [-1.0, 0, 0], [0, math.sin(2 * DEG), math.cos(2 * DEG)]])

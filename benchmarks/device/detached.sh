@@ -1,0 +1,60 @@
+#!/usr/bin/env bash
+# A training run that outlives device calls (run from the repository root on the device).
+# The device ends a call's processes when the call returns, except those in their own process
+# session, which run on while the machine stays warm (30 s idle). So `start` launches the run
+# under setsid and returns at once; `watch` follows it; `stop` asks for the runner's clean stop
+# (SIGTERM: the chunk in flight, a checkpoint, the light export) and waits for it. No restore or
+# recompile between calls, unlike resume.sh. Every verb brings the light run directory back as
+# $OUT/NAME.tar (config, metrics, summary, export.npz; no checkpoints) and the log as $OUT/NAME.log.
+#
+#   bash benchmarks/device/detached.sh start RUN_DIR [python -m imarl_jax.train arguments ...]
+#   bash benchmarks/device/detached.sh watch RUN_DIR SECONDS   # returns early when the run ends
+#   bash benchmarks/device/detached.sh stop RUN_DIR [SECONDS]   # SIGTERM, wait up to SECONDS (300)
+#
+# XLA_FLAGS and XLA_PYTHON_CLIENT_MEM_FRACTION (default 0.9) pass through to the run.
+export PYTHONUNBUFFERED=1 JAX_COMPILATION_CACHE_DIR=$PWD/.jax_cache
+verb=$1; run=$2; shift 2
+name=$(basename "$run"); log="$run.log"; pidfile="$run.pid"
+alive() { [ -f "$pidfile" ] && kill -0 "$(cat "$pidfile")" 2>/dev/null; }
+report() {  # the newest metrics row per seed, one line each, and the light directory back
+  [ -f "$run/metrics.jsonl" ] && python3 - "$run/metrics.jsonl" <<'EOF'
+import json, sys
+rows = {}
+for line in open(sys.argv[1]):
+    r = json.loads(line)
+    rows[(r.get("point", 0), r["seed"])] = r
+for (p, s), r in sorted(rows.items()):
+    keys = ("env_steps", "rotation", "polarization", "demo_return", "background_return", "ess", "wall_time")
+    print(f"point {p} seed {s}: " + " ".join(f"{k}={r[k]:.4g}" for k in keys if isinstance(r.get(k), (int, float))))
+EOF
+  if [ -d "$run" ] && [ -n "$OUT" ]; then
+    tar cf "$OUT/$name.tar" --exclude=checkpoints -C "$run" . && cp "$log" "$OUT/$name.log" 2>/dev/null
+  fi
+  return 0
+}
+case $verb in
+  start)
+    nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null | tee "${OUT:-/tmp}/gpu.txt"
+    if alive; then echo "$run is already running (pid $(cat "$pidfile"))"; exit 1; fi
+    mkdir -p "$(dirname "$run")"
+    XLA_PYTHON_CLIENT_MEM_FRACTION=${XLA_PYTHON_CLIENT_MEM_FRACTION:-0.9} \
+      setsid python -m imarl_jax.train "$@" --no-progress --out "$run" > "$log" 2>&1 < /dev/null &
+    echo $! > "$pidfile"
+    sleep 5
+    if alive; then echo "started $run (pid $(cat "$pidfile")) at $(date -u +%H:%M:%S) UTC"
+    else echo "$run ended at once:"; cat "$log"; exit 1; fi ;;
+  watch)
+    end=$(( $(date +%s) + ${1:-60} ))
+    while alive && [ "$(date +%s)" -lt "$end" ]; do
+      sleep $(( end - $(date +%s) < 60 ? (end - $(date +%s) > 0 ? end - $(date +%s) : 1) : 60 ))
+      echo "--- $(date -u +%H:%M:%S) UTC"; report | tail -n 8
+    done
+    alive && echo "running" || { echo "ended:"; tail -n 5 "$log"; } ;;
+  stop)
+    if alive; then kill -TERM "$(cat "$pidfile")"; fi
+    end=$(( $(date +%s) + ${1:-300} ))
+    while alive && [ "$(date +%s)" -lt "$end" ]; do sleep 2; done
+    alive && echo "still running after ${1:-300} s" || { echo "ended:"; tail -n 5 "$log"; } ;;
+  *) echo "usage: detached.sh start|watch|stop RUN_DIR ..."; exit 2 ;;
+esac
+report
