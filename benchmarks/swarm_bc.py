@@ -11,8 +11,9 @@ neighbour observation can express the demonstrated behaviour, and a policy that 
 a matter of learning (RL or reward), not of representation. For scale it also runs the zone
 model itself from the same kind of initial states (not only the accepted, milling episodes that
 the demonstrations keep), with every fish perceiving all others as usual, and restricted to the
-observation's k nearest neighbours: can a rule that sees only those neighbours mill? Prints one
-JSON line.
+observation's k nearest neighbours: can a rule that sees only those neighbours mill? With
+`--tune-nearest K`, CMA-ES also searches SPEC's radius box for the K-neighbour rule's best mill.
+Prints one JSON line.
 """
 
 from __future__ import annotations
@@ -69,6 +70,8 @@ def main() -> None:
     parser.add_argument("--zone-episodes", type=int, default=32, help="zone-model episodes per variant")
     parser.add_argument("--zone-nearest", type=int, nargs="*", default=None, metavar="K",
                         help="zone-model variants that see K nearest neighbours (default: the observation's)")
+    parser.add_argument("--tune-nearest", type=int, default=None, metavar="K",
+                        help="also tune the radii by CMA-ES for the zone model that sees K nearest neighbours")
     parser.add_argument("--figure", default=None, help="PNG: zone-model rotation against the neighbours it sees")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
@@ -136,6 +139,16 @@ def main() -> None:
         result[f"{name}_milling_fraction"] = float(np.mean(rot > 0.8))
         if nearest is not None:
             curve.append((nearest, rot))
+    if args.tune_nearest is not None:
+        k = args.tune_nearest
+        radii, history = demos.tune_radii(trainer.env, jax.random.PRNGKey(args.seed + 3), progress=False, nearest=k)
+        zone = demos.zone_from_radii(jnp.asarray(radii), trainer.env.params.field_of_view)
+        one = lambda kk: swarm.rollout_expert(trainer.env, kk, zone, record=False, nearest=k)["rotation"].mean()  # noqa: E731
+        rot = np.asarray(jax.jit(jax.vmap(one))(jax.random.split(jax.random.PRNGKey(args.seed + 4), args.zone_episodes)))
+        result[f"zone_{k}_nearest_tuned"] = {"radii_r_r_r_o_r_a": [float(radii[0]), float(radii[0] + radii[1]),
+                                                                   float(radii.sum())],
+                                            "cma_best_per_generation": [round(h["best"], 3) for h in history],
+                                            "rotation": float(rot.mean()), "milling_fraction": float(np.mean(rot > 0.8))}
     if args.figure:
         draw(args.figure, curve, config.env.params.num_fish, result)
     result["wall_s"] = round(time.time() - t0, 1)

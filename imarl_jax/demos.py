@@ -145,18 +145,21 @@ def zone_from_radii(radii: jax.Array, field_of_view: float) -> swarm.Zone:
                       field_of_view=jnp.asarray(field_of_view, jnp.float32))
 
 
-def mean_rotation(env: swarm.SwarmEnv, radii: jax.Array, keys: jax.Array) -> jax.Array:
-    """Time-averaged rotation over whole episodes, averaged over replicate keys."""
+def mean_rotation(env: swarm.SwarmEnv, radii: jax.Array, keys: jax.Array, nearest: int | None = None) -> jax.Array:
+    """Time-averaged rotation over whole episodes, averaged over replicate keys (`nearest`: see
+    `swarm.rollout_expert`)."""
     zone = zone_from_radii(radii, env.params.field_of_view)
-    per_episode = jax.vmap(lambda k: swarm.rollout_expert(env, k, zone, record=False)["rotation"].mean())(keys)
+    per_episode = jax.vmap(lambda k: swarm.rollout_expert(env, k, zone, record=False, nearest=nearest)
+                           ["rotation"].mean())(keys)
     return per_episode.mean()
 
 
 def tune_radii(env: swarm.SwarmEnv, key: jax.Array, generations: int = 20, population: int = 32,
-               replicates: int = 4, progress: bool = True) -> tuple[np.ndarray, list[dict]]:
+               replicates: int = 4, progress: bool = True, nearest: int | None = None) -> tuple[np.ndarray, list[dict]]:
     """CMA-ES (evosax) maximising time-averaged rotation over the three radii (SPEC section 1).
 
-    Search runs in the unit cube mapped onto the box; returns the best radii and the history."""
+    Search runs in the unit cube mapped onto the box; returns the best radii and the history.
+    `nearest` tunes the zone model restricted to that many nearest neighbours (analysis)."""
     from evosax.algorithms import CMA_ES
 
     low, high = jnp.asarray(RADII_LOW, jnp.float32), jnp.asarray(RADII_HIGH, jnp.float32)
@@ -171,7 +174,7 @@ def tune_radii(env: swarm.SwarmEnv, key: jax.Array, generations: int = 20, popul
     @jax.jit
     def fitness(population_x, k):
         keys = jax.random.split(k, replicates)  # common random numbers across the population
-        return jax.vmap(lambda x: mean_rotation(env, to_radii(x), keys))(population_x)
+        return jax.vmap(lambda x: mean_rotation(env, to_radii(x), keys, nearest))(population_x)
 
     history, best_value, best_radii = [], -np.inf, np.asarray(to_radii(start))
     bar = _progress(generations, "CMA-ES generations", progress)

@@ -102,6 +102,10 @@ def test_cmaes_objective_averages_the_whole_episode():
     per_step = jax.jit(jax.vmap(lambda k: swarm.rollout_expert(env, k, record=False)["rotation"]))(keys)
     assert value == pytest.approx(float(per_step.mean()), rel=1e-5)
     assert value != pytest.approx(float(per_step[:, 0].mean()), rel=1e-2)
+    # The k-nearest analysis variant: all N - 1 neighbours is the model itself, fewer is not.
+    restricted = jax.jit(lambda r, k: demos.mean_rotation(env, r, keys, nearest=k), static_argnums=1)
+    assert float(restricted(radii, 9)) == pytest.approx(value, rel=1e-6)
+    assert float(restricted(radii, 2)) != pytest.approx(value, rel=1e-3)
 
 
 def test_cmaes_tuning_improves_rotation_and_is_recorded(tmp_path):
