@@ -12,7 +12,9 @@ a matter of learning (RL or reward), not of representation. For scale it also ru
 model itself from the same kind of initial states (not only the accepted, milling episodes that
 the demonstrations keep), with every fish perceiving all others as usual, and restricted to the
 observation's k nearest neighbours: can a rule that sees only those neighbours mill? With
-`--tune-nearest K`, CMA-ES also searches SPEC's radius box for the K-neighbour rule's best mill.
+`--tune-nearest K`, CMA-ES also searches SPEC's radius box for the K-neighbour rule's best mill;
+with `--dagger R`, R rounds of DAgger (the zone model labels the states the clone visits) follow
+the cloning, which separates what the observation cannot express from compounding errors.
 Prints one JSON line.
 """
 
@@ -36,6 +38,18 @@ def zone_model_rotation(env, key: jax.Array, episodes: int, nearest: int | None)
     """Time-averaged rotation [episodes] of the zone model (`nearest`: see `swarm.rollout_expert`)."""
     one = lambda k: swarm.rollout_expert(env, k, record=False, nearest=nearest)["rotation"].mean()  # noqa: E731
     return np.asarray(jax.jit(jax.vmap(one))(jax.random.split(key, episodes)))
+
+
+def expert_labels(env, traj: dict, key: jax.Array) -> np.ndarray:
+    """The zone model's actions (in the action box, as the demonstrations record them) at the
+    recorded states [K, T, N, 3] of `traj`: [K, T, N, 2]."""
+    def label(positions, headings, k):
+        state = swarm.SwarmState(positions=positions, headings=headings, t=jnp.int32(0))
+        return jnp.clip(env.expert_action(state, k), env.action_low, env.action_high)
+
+    positions, headings = traj["positions"], traj["headings"]
+    keys = jax.random.split(key, positions.shape[0] * positions.shape[1]).reshape(positions.shape[:2] + (-1,))
+    return np.asarray(jax.jit(jax.vmap(jax.vmap(label)))(positions, headings, keys))
 
 
 def draw(path: str, curve, num_fish: int, result: dict) -> None:
@@ -72,6 +86,9 @@ def main() -> None:
                         help="zone-model variants that see K nearest neighbours (default: the observation's)")
     parser.add_argument("--tune-nearest", type=int, default=None, metavar="K",
                         help="also tune the radii by CMA-ES for the zone model that sees K nearest neighbours")
+    parser.add_argument("--dagger", type=int, default=0, metavar="ROUNDS",
+                        help="DAgger rounds after cloning: roll the clone out, label with the zone model, refit")
+    parser.add_argument("--dagger-steps", type=int, default=2000, help="Adam steps per DAgger round")
     parser.add_argument("--figure", default=None, help="PNG: zone-model rotation against the neighbours it sees")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
@@ -110,9 +127,15 @@ def main() -> None:
         return optax.apply_updates(params, updates), opt_state, loss
 
     rng = np.random.default_rng(args.seed)
-    for _ in range(args.steps):
-        idx = rng.integers(0, len(obs_train), args.batch)
-        params, opt_state, loss = update(params, opt_state, jnp.asarray(obs_train[idx]), jnp.asarray(act_train[idx]))
+
+    def fit(params, opt_state, obs, action, steps):
+        loss = jnp.nan
+        for _ in range(steps):
+            idx = rng.integers(0, len(obs), args.batch)
+            params, opt_state, loss = update(params, opt_state, jnp.asarray(obs[idx]), jnp.asarray(action[idx]))
+        return params, opt_state, loss
+
+    params, opt_state, loss = fit(params, opt_state, obs_train, act_train, args.steps)
     test = slice(0, min(len(obs_test), 200_000))
     o, a = jnp.asarray(obs_test[test]), jnp.asarray(act_test[test])
     result = {"benchmark": "swarm_bc", "demos": args.demos, "overrides": args.set,
@@ -130,6 +153,24 @@ def main() -> None:
         result[f"clone_{name}_rotation"] = summary["rotation_mean"]
         result[f"clone_{name}_rotation_min_max"] = [min(summary["rotation"]), max(summary["rotation"])]
         result[f"clone_{name}_polarization"] = summary["polarization_mean"]
+    if args.dagger:
+        # DAgger: label the states the clone visits with the zone model's action and refit, so
+        # that the clone is not judged by the compounding errors of plain cloning alone.
+        obs_all, act_all, rounds = obs_train, act_train, []
+        for r in range(args.dagger):
+            traj = evaluate.rollout_policy(trainer, params, scaler, jax.random.PRNGKey(args.seed + 10 + r),
+                                           args.episodes, record=True)
+            labels = expert_labels(trainer.env, traj, jax.random.PRNGKey(args.seed + 100 + r))
+            obs_all = np.concatenate([obs_all, np.asarray(traj["obs"]).reshape(-1, obs_all.shape[1])])
+            act_all = np.concatenate([act_all, labels.reshape(-1, act_all.shape[1])])
+            params, opt_state, loss = fit(params, opt_state, obs_all, act_all, args.dagger_steps)
+            summary = evaluate.summarise(evaluate.rollout_policy(trainer, params, scaler,
+                                                                 jax.random.PRNGKey(args.seed + 1), args.episodes))
+            rounds.append({"round": r + 1, "samples": int(len(obs_all)), "visited_rotation": float(np.mean(traj["rotation"])),
+                           "rotation": summary["rotation_mean"], "rotation_min_max": [min(summary["rotation"]),
+                                                                                      max(summary["rotation"])],
+                           "polarization": summary["polarization_mean"]})
+        result["dagger"] = rounds
     curve = []
     variants = [("zone_all", None)] + [(f"zone_{k}_nearest", k)
                                        for k in args.zone_nearest or [config.env.params.num_neighbours]]
