@@ -46,7 +46,7 @@ case $verb in
   watch)
     end=$(( $(date +%s) + ${1:-60} ))
     while alive && [ "$(date +%s)" -lt "$end" ]; do
-      sleep $(( end - $(date +%s) < 60 ? (end - $(date +%s) > 0 ? end - $(date +%s) : 1) : 60 ))
+      left=$(( end - $(date +%s) )); sleep $(( left > 60 ? 60 : (left > 0 ? left : 1) ))
       echo "--- $(date -u +%H:%M:%S) UTC"; report | tail -n 8
     done
     alive && echo "running" || { echo "ended:"; tail -n 5 "$log"; } ;;
