@@ -34,9 +34,9 @@ from imarl_jax import demos, distributions, evaluate, train
 from imarl_jax.config import load_config
 
 
-def zone_model_rotation(env, key: jax.Array, episodes: int, nearest: int | None) -> np.ndarray:
-    """Time-averaged rotation [episodes] of the zone model (`nearest`: see `swarm.rollout_expert`)."""
-    one = lambda k: swarm.rollout_expert(env, k, record=False, nearest=nearest)["rotation"].mean()  # noqa: E731
+def zone_model_rotation(env, key: jax.Array, episodes: int, nearest: int | None, zone=None) -> np.ndarray:
+    """Time-averaged rotation [episodes] of the zone model (`nearest`, `zone`: see `swarm.rollout_expert`)."""
+    one = lambda k: swarm.rollout_expert(env, k, zone, record=False, nearest=nearest)["rotation"].mean()  # noqa: E731
     return np.asarray(jax.jit(jax.vmap(one))(jax.random.split(key, episodes)))
 
 
@@ -184,8 +184,7 @@ def main() -> None:
         k = args.tune_nearest
         radii, history = demos.tune_radii(trainer.env, jax.random.PRNGKey(args.seed + 3), progress=False, nearest=k)
         zone = demos.zone_from_radii(jnp.asarray(radii), trainer.env.params.field_of_view)
-        one = lambda kk: swarm.rollout_expert(trainer.env, kk, zone, record=False, nearest=k)["rotation"].mean()  # noqa: E731
-        rot = np.asarray(jax.jit(jax.vmap(one))(jax.random.split(jax.random.PRNGKey(args.seed + 4), args.zone_episodes)))
+        rot = zone_model_rotation(trainer.env, jax.random.PRNGKey(args.seed + 4), args.zone_episodes, k, zone)
         result[f"zone_{k}_nearest_tuned"] = {"radii_r_r_r_o_r_a": [float(radii[0]), float(radii[0] + radii[1]),
                                                                    float(radii.sum())],
                                             "cma_best_per_generation": [round(h["best"], 3) for h in history],
