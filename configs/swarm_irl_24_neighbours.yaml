@@ -1,7 +1,8 @@
 # The swarm IRL of configs/swarm_irl.yaml with every other fish in the observation (24 nearest
 # neighbours, 120 features) instead of SPEC's 7. Why: the zone model that makes the demonstrations
 # mills only when each fish reacts to nearly all others; restricted to its 7 nearest neighbours it
-# never mills (benchmarks/swarm_bc.py, RESULTS session 12), so a 7-neighbour policy cannot copy it.
+# never mills, and a 7-neighbour clone of the demonstrations reaches rotation 0.2-0.3 (0.5-0.7 with
+# all 24; benchmarks/swarm_bc.py, RESULTS session 12).
 # Uses the settings that turned the 7-neighbour runs towards milling (reward_every 1000, tempered
 # weights); the demonstrations (same episodes, wider observation) go to their own file.
 env:
