@@ -237,18 +237,53 @@ def refresh_vtbc(mem: ReplayMemory, gamma) -> ReplayMemory:
     return mem.replace(vtbc=jnp.roll(vtbc, oldest, axis=0))
 
 
-def observation_moments(mem: ReplayMemory) -> tuple[jax.Array, jax.Array]:
-    """Per-dimension mean and std over the filled rows (all environments and agents)."""
-    filled = (jnp.arange(mem.rows) < mem.size)[:, None, None, None]
+# Rows per chunk of the O(capacity) passes over the observations: a whole-field expression
+# (`(obs - mean) / std`) makes a second replay-sized buffer, and on a GPU its temporaries made
+# the 4-seed, 24-neighbour program need 48 GB for a 14 GB state (H100, session 13).
+CHUNK_ROWS = 4096
+
+
+def _chunked(rows: int, chunk_rows: int, body, init):
+    """fori_loop over row chunks [start, start + c): at most `chunk_rows` rows and at least 8
+    chunks (a chunk's temporaries are at most an eighth of the field). The last chunk is shifted
+    back to end at `rows`; `fresh` masks out its rows that an earlier chunk had."""
+    c = max(1, min(chunk_rows, -(-rows // 8)))
+
+    def step(i, carry):
+        start = jnp.minimum(i * c, rows - c)
+        index = start + jnp.arange(c)
+        return body(start, c, index, index >= i * c, carry)
+    return jax.lax.fori_loop(0, -(-rows // c), step, init)
+
+
+def observation_moments(mem: ReplayMemory, chunk_rows: int = CHUNK_ROWS) -> tuple[jax.Array, jax.Array]:
+    """Per-dimension mean and std over the filled rows (all environments and agents).
+
+    Two chunked passes (sum, then squared deviations from the mean: no cancellation), so nothing
+    replay-sized is allocated."""
     count = jnp.maximum(mem.size * mem.num_envs * mem.num_agents, 1)
-    mean = jnp.sum(jnp.where(filled, mem.obs, 0.0), axis=(0, 1, 2)) / count
-    var = jnp.sum(jnp.where(filled, (mem.obs - mean) ** 2, 0.0), axis=(0, 1, 2)) / count
-    std = jnp.sqrt(var)
+    zero = jnp.zeros(mem.obs.shape[-1], mem.obs.dtype)
+
+    def moment(centre, power):
+        def body(start, c, index, fresh, total):
+            x = jax.lax.dynamic_slice_in_dim(mem.obs, start, c)
+            keep = (fresh & (index < mem.size))[:, None, None, None]
+            return total + jnp.sum(jnp.where(keep, (x - centre) ** power, 0.0), axis=(0, 1, 2))
+        return _chunked(mem.rows, chunk_rows, body, zero) / count
+
+    mean = moment(zero, 1)
+    std = jnp.sqrt(moment(mean, 2))
     return mean, jnp.where(std < 1e-6, 1.0, std)  # constant features keep their scale
 
 
-def rescale(mem: ReplayMemory, mean: jax.Array, std: jax.Array) -> ReplayMemory:
-    return mem.replace(obs=(mem.obs - mean) / std, final_obs=(mem.final_obs - mean) / std)
+def rescale(mem: ReplayMemory, mean: jax.Array, std: jax.Array, chunk_rows: int = CHUNK_ROWS) -> ReplayMemory:
+    """(obs - mean) / std, in place chunk by chunk (the loop carries the one observation buffer)."""
+    def body(start, c, index, fresh, obs):
+        x = jax.lax.dynamic_slice_in_dim(obs, start, c)
+        x = jnp.where(fresh[:, None, None, None], (x - mean) / std, x)  # the shifted last chunk
+        return jax.lax.dynamic_update_slice_in_dim(obs, x, start, 0)
+    obs = _chunked(mem.rows, chunk_rows, body, mem.obs)
+    return mem.replace(obs=obs, final_obs=(mem.final_obs - mean) / std)
 
 
 # ----------------------------------------------------------------------------- whole episodes (GCL)

@@ -287,7 +287,11 @@ class Trainer:
         learned = end - length >= starts  # the block ran policy updates
         step = end - 1                    # the iteration of the newest replay row
         first = (end >= starts) & ~learned  # replay reached start_size during this block
-        state = jax.lax.cond(first, lambda s: self._start(s, hp, step, demos), lambda s: s, state)
+        # Two conds on one predicate: in one branch XLA copied the whole observation field twice
+        # (the in-place rescaling loop, then the reward refresh loop; CPU HLO, 24 neighbours).
+        state = jax.lax.cond(first, lambda s: self._fit_scaler(s, hp), lambda s: s, state)
+        if self.learns_reward:
+            state = jax.lax.cond(first, lambda s: self._start_gcl(s, hp, step, demos), lambda s: s, state)
         if self.learns_reward:
             e = self.config.train.num_envs
             key, k_reward = jax.random.split(state.key)
@@ -302,11 +306,6 @@ class Trainer:
             state = jax.lax.cond(due, reward_branch, lambda s: s, state)
         due = learned & self._crossed(end, length, self.refresh_iterations, starts)
         return jax.lax.cond(due, lambda s: self._refresh(s, hp), lambda s: s, state)
-
-    def _start(self, state: TrainState, hp: HParams, step, demos) -> TrainState:
-        """Once, when replay first holds `start_size` steps: fit the rescaling (and start GCL)."""
-        state = self._fit_scaler(state, hp)
-        return self._start_gcl(state, hp, step, demos) if self.learns_reward else state
 
     def _refresh(self, state: TrainState, hp: HParams) -> TrainState:
         mem = replay.refresh_final_values(state.replay, self._value_fn(state.policy_params))

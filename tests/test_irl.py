@@ -162,3 +162,22 @@ def test_demos_from_run_records_the_policy_in_the_demo_format(irl_run, tmp_path,
     older = str(tmp_path / "older.npz")
     demos_lib.main(["from-run", "--run", run_dir, "--step", "120", "--episodes", "1", "--out", older])
     assert demos_lib.load(older, env_name="swarm", num_agents=4).meta["source_env_steps"] == 120
+
+
+def test_program_allocates_nothing_replay_sized_beyond_the_state(tmp_path):
+    """The one-off rescaling of replay (moments, then (obs - mean) / std) made a second buffer of
+    the stored observations, and in the branch that also starts GCL XLA copied them twice more:
+    the 4-seed, 24-neighbour swarm program needed 48 GB for a 14 GB state on an H100 (session 13).
+    With 120 features and long episodes the observations dominate every other array, so XLA's
+    temporary buffers must stay well below them (before the fix: 2.3 times them; now 0.24)."""
+    config = cfg.from_dict(cfg.apply_overrides({}, [
+        *TINY_IRL, "env.num_fish=25", "env.num_neighbours=24", "env.episode_length=100", "gcl.background_size=50",
+        "replay.capacity=8000", "gcl.refresh_chunk=500", f"gcl.demos={tmp_path / 'demos.npz'}"]))
+    runner.ensure_demos(config)
+    trainer = train.make_train(config)
+    hp, demos = trainer.hparams(), trainer.demo_data()
+    state = jax.eval_shape(lambda: train.init_states(trainer, [0, 1]))
+    n = trainer.learning_starts() + 2 * trainer.block_length  # the scaler fit and GCL start run
+    memory = train.make_advance(trainer, n).lower(state, hp, jnp.int32(0), demos).compile().memory_analysis()
+    obs_bytes = state.replay.obs.size * state.replay.obs.dtype.itemsize
+    assert memory.temp_size_in_bytes < 0.5 * obs_bytes, (memory.temp_size_in_bytes, obs_bytes)

@@ -120,6 +120,26 @@ def test_far_count_stays_equal_to_a_recount():
     assert int(mem.far_count) > 0
 
 
+@pytest.mark.parametrize("chunk_rows", [3, 4, 100])
+def test_chunked_moments_and_rescaling_against_numpy(chunk_rows):
+    """Over a partly filled ring of 40 rows, chunks of 3 (the last one shifted back over rows
+    already done), 4 (dividing the rows) and 5 (asked for 100: at least 8 chunks) give the
+    float64 moments and rescale every row exactly once."""
+    rng = np.random.default_rng(4)
+    mem = replay.init(capacity=80, num_envs=E, num_agents=N, obs_dim=D, act_dim=A, episode_length=100)
+    mem, _ = fill(mem, 27, rng)
+    mem = mem.replace(obs=mem.obs + 50.0)  # a large offset: sums of squares would cancel
+    mean, std = replay.observation_moments(mem, chunk_rows)
+    filled = np.asarray(mem.obs[:27]).reshape(-1, D).astype(np.float64)
+    np.testing.assert_allclose(np.asarray(mean), filled.mean(0), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(std), filled.std(0), rtol=1e-4)
+    scaled = replay.rescale(mem, mean, std, chunk_rows)
+    expected = (np.asarray(mem.obs, np.float64) - np.asarray(mean)) / np.asarray(std)
+    np.testing.assert_allclose(np.asarray(scaled.obs), expected, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(scaled.final_obs),
+                               (np.asarray(mem.final_obs, np.float64) - np.asarray(mean)) / np.asarray(std), rtol=1e-5, atol=1e-5)
+
+
 def test_rescaling_uses_filled_rows_only():
     rng = np.random.default_rng(3)
     mem = replay.init(capacity=20, num_envs=E, num_agents=N, obs_dim=D, act_dim=A, episode_length=100)
