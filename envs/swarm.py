@@ -157,6 +157,29 @@ def polarization(headings: jax.Array) -> jax.Array:
     return jnp.linalg.norm(jnp.sum(headings, axis=-2), axis=-1) / headings.shape[-2]
 
 
+def school_radius(positions: jax.Array) -> jax.Array:
+    """Mean distance of the agents (axis -2) from their centroid; any leading batch axes. With
+    `nearest_distance`, tells a tight mill from a wide one of the same rotation."""
+    centred = positions - jnp.mean(positions, axis=-2, keepdims=True)
+    return jnp.mean(jnp.linalg.norm(centred, axis=-1), axis=-1)
+
+
+def nearest_distance(positions: jax.Array) -> jax.Array:
+    """Mean over the agents (axis -2) of the distance to the nearest other agent."""
+    diff = positions[..., None, :, :] - positions[..., :, None, :]
+    squared = jnp.where(jnp.eye(positions.shape[-2], dtype=bool), jnp.inf, jnp.sum(diff * diff, axis=-1))
+    return jnp.mean(jnp.sqrt(jnp.min(squared, axis=-1)), axis=-1)  # N square roots, not N^2
+
+
+def order_parameters(positions: jax.Array, headings: jax.Array) -> dict:
+    """The per-step swarm metrics that training logs and evaluation averages over episodes."""
+    return {"rotation": rotation(positions, headings), "polarization": polarization(headings),
+            "school_radius": school_radius(positions), "nearest_distance": nearest_distance(positions)}
+
+
+ORDER_PARAMETERS = ("rotation", "polarization", "school_radius", "nearest_distance")
+
+
 def _pairwise(positions: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Displacements x_j - x_i [N, N, 3], distances [N, N] and unit vectors e_ij [N, N, 3]."""
     diff = positions[None, :, :] - positions[:, None, :]
@@ -325,6 +348,11 @@ class SwarmEnv:
         return self.params.episode_length
 
     @property
+    def info_keys(self) -> tuple[str, ...]:
+        """The per-step metrics of `step`'s info (training logs their episode averages)."""
+        return ORDER_PARAMETERS
+
+    @property
     def zone(self) -> Zone:
         return Zone.from_params(self.params)
 
@@ -370,8 +398,7 @@ class SwarmEnv:
         n = self.params.num_fish
         terminated = jnp.zeros((n,), dtype=bool)
         truncated = jnp.broadcast_to(new.t >= self.params.episode_length, (n,))
-        info = {"rotation": rotation(positions, headings), "polarization": polarization(headings)}
-        return new, self.observe(new), reward, terminated, truncated, info
+        return new, self.observe(new), reward, terminated, truncated, order_parameters(positions, headings)
 
     def reward(self, state: SwarmState) -> jax.Array:
         """Forward-RL reward [N] of a state (only used when the reward is known)."""

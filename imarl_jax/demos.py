@@ -11,6 +11,7 @@ rewards[t] is the environment reward of that transition.
     python -m imarl_jax.demos swarm --num 50 --min-rotation 0.8 --seed 0 --out data/swarm_milling.npz
     python -m imarl_jax.demos swarm --tune ...   # CMA-ES on the radii first (SPEC section 1)
     python -m imarl_jax.demos from-run --run runs/NAME --episodes 100 --out data/NAME_expert.npz
+    python -m imarl_jax.demos summary FILE [FILE ...] [--from-step 500]   # swarm: order and geometry
 """
 
 from __future__ import annotations
@@ -289,6 +290,27 @@ def record_from_run(run_dir: str, out: str, episodes: int, seed_index: int = 0, 
     return out
 
 
+def swarm_summary(demos: Demos, from_step: int = 0) -> dict:
+    """Order parameters and school geometry (`swarm.ORDER_PARAMETERS`) of swarm episodes, each
+    averaged over its steps from `from_step` on, then mean and spread over the episodes: tells a
+    tight mill from a wide one of the same rotation (RESULTS session 13)."""
+    if "positions" not in demos.extras:
+        raise DemoFileError("not swarm episodes: no positions and headings recorded")
+    steps = demos.obs.shape[1]
+    if not 0 <= from_step < int(demos.lengths.min()):
+        raise ConfigError(f"--from-step: {from_step} is out of range; must be in [0, {int(demos.lengths.min())})")
+    per_step = jax.jit(lambda p, h: jax.lax.map(lambda ph: swarm.order_parameters(*ph), (p, h)))(
+        jnp.asarray(demos.extras["positions"]), jnp.asarray(demos.extras["headings"]))  # {key: [K, T]}
+    t = np.arange(steps)[None, :]
+    mask = (t >= from_step) & (t < demos.lengths[:, None])
+    out: dict[str, Any] = {"episodes": demos.num_episodes, "from_step": from_step}
+    for key in swarm.ORDER_PARAMETERS:
+        per_episode = (np.asarray(per_step[key]) * mask).sum(axis=1) / mask.sum(axis=1)
+        out[key] = round(float(per_episode.mean()), 4)
+        out[f"{key}_std"] = round(float(per_episode.std()), 4)
+    return out
+
+
 def _parse_env_sets(sets: Sequence[str]) -> dict:
     data = apply_overrides({}, sets)
     unknown = [k for k in data if k != "env"]
@@ -321,7 +343,15 @@ def main(argv: Sequence[str] | None = None) -> None:
     fr.add_argument("--key", type=int, default=0, help="random key of the rollouts (resets, noise)")
     fr.add_argument("--step", type=int, default=None, metavar="N",
                     help="record from the kept checkpoint of env step N (default: the light export)")
+    su = sub.add_parser("summary", help="swarm episodes of demonstration files: order parameters and geometry")
+    su.add_argument("files", nargs="+", metavar="FILE")
+    su.add_argument("--from-step", type=int, default=0, help="average over the steps from this one on")
     args = parser.parse_args(argv)
+    if args.command == "summary":
+        summaries = [{"file": path, **swarm_summary(load(path, env_name="swarm"), args.from_step)} for path in args.files]
+        for summary in summaries:
+            print(json.dumps(summary))
+        return
     if args.command == "from-run":
         if args.episodes < 1:
             raise ConfigError("--episodes must be >= 1")

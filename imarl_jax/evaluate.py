@@ -26,6 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from envs import swarm
 from imarl_jax import distributions
 from imarl_jax.config import cli_main
 
@@ -73,7 +74,7 @@ def summarise(traj: dict) -> dict:
     out = {"episodes": int(reward.shape[0]), "return_mean": float(returns.mean()),
            "return_std": float(returns.std()), "returns": returns.tolist(),
            "length_mean": float(alive.sum(axis=1).mean())}
-    for key in ("rotation", "polarization"):
+    for key in swarm.ORDER_PARAMETERS:  # present in swarm rollouts
         if key in traj:
             per_episode = (np.asarray(traj[key]) * alive).sum(axis=1) / alive.sum(axis=1)
             out[key] = per_episode.tolist()

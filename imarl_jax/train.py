@@ -488,7 +488,7 @@ def make_train(config: Config, load_data: bool = True) -> Trainer:
         output_scale=config.networks.output_scale)
     policy = vracer.Policy(apply=network.apply, kind=v.distribution, low=env.action_low, high=env.action_high)
     updates = max(1, int(round(config.train.updates_per_step * config.train.num_envs)))
-    info_keys = ("rotation", "polarization") if config.env.name == "swarm" else ()
+    info_keys = tuple(getattr(env, "info_keys", ()))  # per-step metrics the environment reports
     demos = load_demo_data(config, env) if config.gcl.enabled and load_data else None
     frozen = None
     if config.reward.from_run is not None and load_data:

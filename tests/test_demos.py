@@ -41,6 +41,29 @@ def test_round_trip(demo_file):
     np.testing.assert_allclose(d.extras["rotation"][1, 7], float(swarm.rotation(s.positions, s.headings)), atol=1e-6)
 
 
+def test_summary_averages_order_and_geometry_from_a_step_on(demo_file, capsys):
+    """`demos summary`: per-episode means over steps >= from_step, then over episodes, against
+    float64 NumPy from the recorded positions and headings (and the recorded rotation)."""
+    d = demos.load(demo_file)
+    out = demos.swarm_summary(d, from_step=10)
+    pos = d.extras["positions"][:, 10:].astype(np.float64)
+    centred = pos - pos.mean(axis=2, keepdims=True)
+    radius = np.linalg.norm(centred, axis=-1).mean(-1).mean(-1)
+    dist = np.linalg.norm(pos[..., None, :, :] - pos[..., :, None, :], axis=-1)
+    dist[..., np.arange(6), np.arange(6)] = np.inf
+    spacing = dist.min(-1).mean(-1).mean(-1)
+    assert out["episodes"] == 3 and out["from_step"] == 10
+    assert out["school_radius"] == pytest.approx(radius.mean(), rel=1e-3)
+    assert out["school_radius_std"] == pytest.approx(radius.std(), rel=1e-2, abs=1e-4)
+    assert out["nearest_distance"] == pytest.approx(spacing.mean(), rel=1e-3)
+    assert out["rotation"] == pytest.approx(d.extras["rotation"][:, 10:].mean(-1).mean(), abs=1e-4)
+    demos.main(["summary", demo_file, demo_file, "--from-step", "10"])
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert len(lines) == 2 and '"school_radius"' in lines[0]
+    with pytest.raises(demos.ConfigError, match="--from-step"):
+        demos.swarm_summary(d, from_step=40)
+
+
 def test_acceptance_threshold_is_applied(tmp_path):
     path = str(tmp_path / "milling.npz")
     demos.make_swarm_demos(path, num=2, min_rotation=0.5, seed=1, env_options={"episode_length": 300},

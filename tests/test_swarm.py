@@ -51,6 +51,29 @@ def test_order_parameters_batch_over_leading_axes():
     assert float(r[2, 3]) == pytest.approx(float(swarm.rotation(jnp.asarray(positions[2, 3]), jnp.asarray(headings[2, 3]))), rel=1e-5)
 
 
+def test_school_geometry_against_float64():
+    """Radius and nearest-neighbour spacing (which tell a tight mill from a wide one of the same
+    rotation, RESULTS session 13) against float64 NumPy, batched, and exact on a ring."""
+    rng = np.random.default_rng(2)
+    positions = rng.normal(size=(3, 5, 11, 3)) * 4.0 + 20.0
+    centred = positions - positions.mean(axis=-2, keepdims=True)
+    radius = np.linalg.norm(centred, axis=-1).mean(-1)
+    dist = np.linalg.norm(positions[..., None, :, :] - positions[..., :, None, :], axis=-1)
+    dist[..., np.arange(11), np.arange(11)] = np.inf
+    np.testing.assert_allclose(np.asarray(swarm.school_radius(jnp.asarray(positions, jnp.float32))), radius, rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(swarm.nearest_distance(jnp.asarray(positions, jnp.float32))),
+                               dist.min(-1).mean(-1), rtol=1e-5)
+    n = 24
+    angle = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    ring = np.stack([np.cos(angle), np.sin(angle), np.zeros(n)], -1) * 5.0
+    assert float(swarm.school_radius(jnp.asarray(ring))) == pytest.approx(5.0, rel=1e-5)
+    assert float(swarm.nearest_distance(jnp.asarray(ring))) == pytest.approx(10 * np.sin(np.pi / n), rel=1e-5)
+    env = envs.make("swarm")
+    state, _ = env.reset(jax.random.PRNGKey(0))
+    info = env.step(state, jnp.zeros((env.num_agents, 2)), jax.random.PRNGKey(1))[-1]
+    assert set(info) == set(env.info_keys) == set(swarm.ORDER_PARAMETERS)
+
+
 def test_random_headings_give_low_order():
     env = envs.make("swarm")
     keys = jax.random.split(jax.random.PRNGKey(0), 200)

@@ -195,7 +195,7 @@ def test_resume_continues_exactly_and_evaluate(tmp_path, capsys):
     seed0 = [r["wall_time"] for r in rows if r["seed"] == 0]
     assert seed0[1] == walls[40] and seed0[2] >= walls[40] and seed0 == sorted(seed0)  # training time goes on
     required = {"seed", "env_steps", "policy_updates", "episode_return", "beta", "off_policy_fraction",
-                "learning_rate", "wall_time", "rotation", "polarization"}
+                "learning_rate", "wall_time", "rotation", "polarization", "school_radius", "nearest_distance"}
     assert required <= set(rows[0])
     assert os.path.exists(tmp_path / "full" / "summary.json") and os.path.exists(tmp_path / "full" / "config.yaml")
     report = evaluate.evaluate_run(str(tmp_path / "full"), seed_index=1, episodes=3)
