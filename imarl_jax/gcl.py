@@ -134,17 +134,40 @@ class Batch:
 # ----------------------------------------------------------------------------- controller
 
 
-def fit_controller(obs: jax.Array, action: jax.Array, mask: jax.Array, ridge: float = 1e-6) -> Controller:
-    """Per action dimension, least squares of a on [1, s] over the masked rows (obs [M, D],
-    action [M, A], mask [M]); sigma is the residual std. A tiny ridge keeps constant features
-    (which rescaling maps to 0) from making the normal equations singular."""
-    w = mask.astype(jnp.float32)[:, None]
-    x = jnp.concatenate([jnp.ones_like(obs[:, :1]), obs], axis=1) * w
-    xtx = x.T @ x
-    scale = jnp.trace(xtx) / xtx.shape[0]
-    weights = jnp.linalg.solve(xtx + ridge * scale * jnp.eye(xtx.shape[0]), x.T @ (action * w))
-    residual = (action - x @ weights) * w
-    std = jnp.sqrt(jnp.sum(residual ** 2, axis=0) / jnp.maximum(jnp.sum(w), 1.0))
+def fit_controller(obs: jax.Array, action: jax.Array, mask: jax.Array, ridge: float = 1e-6,
+                   transform: Callable[[jax.Array], jax.Array] | None = None) -> Controller:
+    """Per action dimension, least squares of a on [1, transform(s)] over the masked rows (obs
+    [M, D], action [M, A], mask [M]; or [C, M, ...] in C chunks); sigma is the residual std. A
+    tiny ridge keeps constant features (which rescaling maps to 0) from making the normal
+    equations singular.
+
+    Two passes over the chunks (normal equations, then residuals): only one chunk is ever
+    transformed and widened, so the demonstrations (1.25 M rows of the swarm) are fitted with
+    chunk-sized temporaries instead of three copies of the whole set."""
+    if obs.ndim == 2:
+        obs, action, mask = obs[None], action[None], mask[None]
+    transform = transform or (lambda x: x)
+
+    def rows(i):
+        w = mask[i].astype(jnp.float32)[:, None]
+        s = transform(obs[i])
+        return jnp.concatenate([jnp.ones_like(s[:, :1]), s], axis=1) * w, action[i] * w, w
+
+    def normal(i, totals):
+        x, a, w = rows(i)
+        return totals[0] + x.T @ x, totals[1] + x.T @ a, totals[2] + jnp.sum(w)
+
+    dim = obs.shape[-1] + 1
+    zeros = (jnp.zeros((dim, dim)), jnp.zeros((dim, action.shape[-1])), jnp.float32(0.0))
+    xtx, xta, count = jax.lax.fori_loop(0, obs.shape[0], normal, zeros)
+    scale = jnp.trace(xtx) / dim
+    weights = jnp.linalg.solve(xtx + ridge * scale * jnp.eye(dim), xta)
+
+    def squares(i, total):
+        x, a, _ = rows(i)
+        return total + jnp.sum((a - x @ weights) ** 2, axis=0)  # masked rows: 0 - 0
+
+    std = jnp.sqrt(jax.lax.fori_loop(0, obs.shape[0], squares, jnp.zeros(action.shape[-1])) / jnp.maximum(count, 1.0))
     return Controller(weights=weights, std=jnp.maximum(std, 1e-6))
 
 

@@ -367,8 +367,9 @@ class Trainer:
         t = demos.obs.shape[1]
         mask = jnp.broadcast_to((jnp.arange(t)[None, :] < demos.length[:, None])[:, :, None], demos.obs.shape[:3])
         d, a = demos.obs.shape[-1], demos.action.shape[-1]
-        controller = gcl.fit_controller(rescale(demos.obs).reshape(-1, d), demos.action.reshape(-1, a),
-                                        mask.reshape(-1))
+        k = demos.obs.shape[0]  # one chunk per demonstration episode, rescaled chunk by chunk
+        controller = gcl.fit_controller(demos.obs.reshape(k, -1, d), demos.action.reshape(k, -1, a),
+                                        mask.reshape(k, -1), transform=rescale)
         demo_row = gcl.demo_columns(self._controller_fn(controller), demos, rescale)
         g = state.gcl.replace(controller=controller, log_q=state.gcl.log_q.at[0, :demo_row.shape[0]].set(demo_row))
         state = state.replace(gcl=g)

@@ -81,6 +81,23 @@ def test_controller_fit_recovers_a_known_linear_controller_for_every_agent():
     np.testing.assert_allclose(padded.weights, controller.weights, atol=1e-4)
 
 
+def test_controller_fit_in_chunks_with_a_transform_equals_one_fit():
+    """The training fits the controller one demonstration episode at a time, rescaling each
+    chunk as it goes: the same controller as one fit on the rescaled rows."""
+    rng = np.random.default_rng(2)
+    c, m, d, a = 5, 300, 4, 2
+    obs = rng.normal(size=(c, m, d)).astype(np.float32) * 3.0 + 1.0
+    action = rng.normal(size=(c, m, a)).astype(np.float32) + obs[..., :1]
+    mask = rng.random((c, m)) < 0.8
+    mean, std = np.float32(1.0), np.float32(3.0)
+    chunked = gcl.fit_controller(jnp.asarray(obs), jnp.asarray(action), jnp.asarray(mask),
+                                 transform=lambda x: (x - mean) / std)
+    whole = gcl.fit_controller(jnp.asarray((obs.reshape(-1, d) - mean) / std), jnp.asarray(action.reshape(-1, a)),
+                               jnp.asarray(mask.reshape(-1)))
+    np.testing.assert_allclose(chunked.weights, whole.weights, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(chunked.std, whole.std, rtol=1e-5)
+
+
 def test_controller_fit_survives_constant_features():
     obs = np.random.default_rng(1).normal(size=(200, 3)).astype(np.float32)
     obs[:, 1] = 0.0  # a constant feature after rescaling
