@@ -216,32 +216,41 @@ def init_background(slots: int, steps: int, agents: int, obs_dim: int, act_dim: 
 
 
 def insert(state: GCLState, obs: jax.Array, action: jax.Array, length: jax.Array, snapshot, step: jax.Array,
-           log_prob_fn: Callable, controller_fn: Callable, demos: DemoData, rescale: Callable) -> GCLState:
+           log_prob_fn: Callable, controller_fn: Callable, demos: DemoData, rescale: Callable,
+           valid: jax.Array | bool = True) -> GCLState:
     """Put one episode (obs [T, N, D] rescaled) and its policy snapshot into the oldest slot, then
     recompute that slot's cache row (the snapshot on every trajectory) and its N columns (every
-    distribution on the new trajectories)."""
+    distribution on the new trajectories). With `valid` false nothing changes; the choice is made
+    per slot, row and column, not by selecting between two whole states (a copy of the set)."""
     bg = state.background
     slot = bg.cursor
     n = obs.shape[1]
-    put = lambda array, value: array.at[slot].set(value)  # noqa: E731
+    valid = jnp.asarray(valid)
+    put = lambda array, value: array.at[slot].set(jnp.where(valid, value, array[slot]))  # noqa: E731
     bg = bg.replace(obs=put(bg.obs, obs), action=put(bg.action, action), length=put(bg.length, length),
                     snapshots=jax.tree_util.tree_map(put, bg.snapshots, snapshot),
-                    cursor=(slot + 1) % bg.slots, filled=jnp.minimum(bg.filled + 1, bg.slots),
-                    last_insert_step=jnp.asarray(step, jnp.int32))
+                    cursor=jnp.where(valid, (slot + 1) % bg.slots, slot),
+                    filled=jnp.where(valid, jnp.minimum(bg.filled + 1, bg.slots), bg.filled),
+                    last_insert_step=jnp.where(valid, jnp.asarray(step, jnp.int32), bg.last_insert_step))
     snapshot_fn = lambda o, a: log_prob_fn(snapshot, o, a)  # noqa: E731
     # Row: the new snapshot on the demonstrations and on every background slot (empty ones too:
     # their columns are never sampled).
     row_demo = demo_columns(snapshot_fn, demos, rescale)
-    row_background = jax.lax.map(lambda ep: episode_log_q(snapshot_fn, *ep), (bg.obs, bg.action, bg.length))
+    # A loop reading slot i in place: `lax.map` over the slot axis made vmapped seeds transpose
+    # the whole background set to slots-first and back (960 MB each way at 24 neighbours, 4 seeds).
+    def slot_row(i, rows):
+        return rows.at[i].set(episode_log_q(snapshot_fn, bg.obs[i], bg.action[i], bg.length[i]))
+    row_background = jax.lax.fori_loop(0, bg.slots, slot_row, jnp.zeros((bg.slots, n), row_demo.dtype))
     row = jnp.concatenate([row_demo, row_background.reshape(-1)])
     # Columns: the controller and every snapshot (the new one included) on the new trajectories.
     column_controller = episode_log_q(controller_fn, obs, action, length)
     column_snapshots = jax.lax.map(lambda p: episode_log_q(lambda o, a: log_prob_fn(p, o, a), obs, action, length),
                                    bg.snapshots)
     columns = jnp.concatenate([column_controller[None], column_snapshots], axis=0)   # [1 + S, N]
-    log_q = state.log_q.at[1 + slot].set(row)
+    log_q = state.log_q.at[1 + slot].set(jnp.where(valid, row, state.log_q[1 + slot]))
     start = demos.num_trajectories + slot * n
-    log_q = jax.lax.dynamic_update_slice(log_q, columns, (0, start))
+    old_columns = jax.lax.dynamic_slice(log_q, (0, start), columns.shape)
+    log_q = jax.lax.dynamic_update_slice(log_q, jnp.where(valid, columns, old_columns), (0, start))
     return state.replace(background=bg, log_q=log_q)
 
 

@@ -353,12 +353,9 @@ class Trainer:
         """Background insert of found episode i (a no-op when there is none)."""
         t = self.env.episode_length
         obs, action = replay.episode_steps(state.replay, episodes.start[i], episodes.env[i], t)
-        inserted = gcl.insert(state.gcl, obs, action, episodes.length[i], state.policy_params, step,
-                              self._policy_log_prob, self._controller_fn(state.gcl.controller), demos,
-                              self._rescale(state))
-        keep = episodes.valid[i]
-        merged = jax.tree_util.tree_map(lambda new, old: jnp.where(keep, new, old), inserted, state.gcl)
-        return state.replace(gcl=merged)
+        return state.replace(gcl=gcl.insert(state.gcl, obs, action, episodes.length[i], state.policy_params, step,
+                                            self._policy_log_prob, self._controller_fn(state.gcl.controller),
+                                            demos, self._rescale(state), valid=episodes.valid[i]))
 
     def _start_gcl(self, state: TrainState, hp: HParams, step, demos: gcl.DemoData) -> TrainState:
         """Once replay is ready (scaler fitted): fit the controller on the rescaled demonstrations,

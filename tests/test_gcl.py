@@ -121,6 +121,14 @@ def test_cache_after_many_fifo_inserts_equals_recomputation():
     assert int(state.background.filled) == 3 and int(state.background.cursor) == 8 % 3
     full = gcl.full_log_q(log_prob, controller_fn, state.background, demos, lambda x: x)
     np.testing.assert_allclose(state.log_q, full, rtol=1e-5, atol=1e-4)
+    # An insert marked invalid (no finished episode was found) changes nothing at all; the
+    # training used to select between two whole states instead, copying the background set.
+    k_p, k_o = jax.random.split(jax.random.PRNGKey(9))
+    same = gcl.insert(state, jax.random.normal(k_o, (T, N, D)), jnp.zeros((T, N, A)), jnp.int32(T),
+                      net.init(k_p, jnp.zeros((D,))), jnp.int32(99), log_prob, controller_fn, demos,
+                      lambda x: x, valid=jnp.bool_(False))
+    for a, b in zip(jax.tree_util.tree_leaves(same), jax.tree_util.tree_leaves(state)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
 def test_trajectory_log_q_and_return_use_all_steps():
