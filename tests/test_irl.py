@@ -169,7 +169,7 @@ def test_program_allocates_nothing_replay_sized_beyond_the_state(tmp_path):
     the stored observations, and in the branch that also starts GCL XLA copied them twice more:
     the 4-seed, 24-neighbour swarm program needed 48 GB for a 14 GB state on an H100 (session 13).
     With 120 features and long episodes the observations dominate every other array, so XLA's
-    temporary buffers must stay well below them (before the fix: 2.3 times them; now 0.24)."""
+    temporary buffers must stay well below them (before the fix: 2.3 times them; now 0.19)."""
     config = cfg.from_dict(cfg.apply_overrides({}, [
         *TINY_IRL, "env.num_fish=25", "env.num_neighbours=24", "env.episode_length=100", "gcl.background_size=50",
         "replay.capacity=8000", "gcl.refresh_chunk=500", f"gcl.demos={tmp_path / 'demos.npz'}"]))
