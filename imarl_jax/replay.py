@@ -243,11 +243,12 @@ def refresh_vtbc(mem: ReplayMemory, gamma) -> ReplayMemory:
 CHUNK_ROWS = 4096
 
 
-def _chunked(rows: int, chunk_rows: int, body, init):
-    """fori_loop over row chunks [start, start + c): at most `chunk_rows` rows and at least 8
-    chunks (a chunk's temporaries are at most an eighth of the field). The last chunk is shifted
-    back to end at `rows`; `fresh` masks out its rows that an earlier chunk had."""
-    c = max(1, min(chunk_rows, -(-rows // 8)))
+def over_row_chunks(rows: int, chunk_rows: int, body, init, min_chunks: int = 8):
+    """fori_loop of `body(start, c, index, fresh, carry)` over row chunks [start, start + c) of a
+    replay field: at most `chunk_rows` rows and at least `min_chunks` chunks (a chunk's
+    temporaries are then at most an eighth of the field). The last chunk is shifted back to end
+    at `rows`; `fresh` masks out its rows that an earlier chunk had."""
+    c = max(1, min(chunk_rows, -(-rows // min_chunks)))
 
     def step(i, carry):
         start = jnp.minimum(i * c, rows - c)
@@ -269,7 +270,7 @@ def observation_moments(mem: ReplayMemory, chunk_rows: int = CHUNK_ROWS) -> tupl
             x = jax.lax.dynamic_slice_in_dim(mem.obs, start, c)
             keep = (fresh & (index < mem.size))[:, None, None, None]
             return total + jnp.sum(jnp.where(keep, (x - centre) ** power, 0.0), axis=(0, 1, 2))
-        return _chunked(mem.rows, chunk_rows, body, zero) / count
+        return over_row_chunks(mem.rows, chunk_rows, body, zero) / count
 
     mean = moment(zero, 1)
     std = jnp.sqrt(moment(mean, 2))
@@ -282,7 +283,7 @@ def rescale(mem: ReplayMemory, mean: jax.Array, std: jax.Array, chunk_rows: int 
         x = jax.lax.dynamic_slice_in_dim(obs, start, c)
         x = jnp.where(fresh[:, None, None, None], (x - mean) / std, x)  # the shifted last chunk
         return jax.lax.dynamic_update_slice_in_dim(obs, x, start, 0)
-    obs = _chunked(mem.rows, chunk_rows, body, mem.obs)
+    obs = over_row_chunks(mem.rows, chunk_rows, body, mem.obs)
     return mem.replace(obs=obs, final_obs=(mem.final_obs - mean) / std)
 
 

@@ -381,16 +381,16 @@ class Trainer:
         """Every replay reward (all entries, all agents) from the current reward network, then the
         V-tbc targets from them: O(capacity), once per reward update."""
         params, mem = state.gcl.params, state.replay
-        rows = min(self.config.gcl.refresh_chunk, mem.rows)
 
         # Chunks read by dynamic slices and written in place: `lax.map(batch_size=...)` reshaped
         # the whole observation field into chunks, a copy of it (CPU HLO: 0.9 GB per update).
-        def chunk(i, reward):
-            start = jnp.minimum(i * rows, mem.rows - rows)  # the last chunk overlaps (same values)
-            take = lambda x: jax.lax.dynamic_slice_in_dim(x, start, rows)  # noqa: E731
-            return jax.lax.dynamic_update_slice_in_dim(reward, self.reward_fn(params, take(mem.obs),
-                                                                               take(mem.action)), start, 0)
-        mem = replay.set_rewards(mem, jax.lax.fori_loop(0, -(-mem.rows // rows), chunk, mem.reward))
+        # The shifted last chunk rewrites rows with the values they already have.
+        def chunk(start, c, index, fresh, reward):
+            take = lambda x: jax.lax.dynamic_slice_in_dim(x, start, c)  # noqa: E731
+            return jax.lax.dynamic_update_slice_in_dim(reward, self.reward_fn(params, take(mem.obs), take(mem.action)),
+                                                       start, 0)
+        reward = replay.over_row_chunks(mem.rows, self.config.gcl.refresh_chunk, chunk, mem.reward, min_chunks=1)
+        mem = replay.set_rewards(mem, reward)
         mem = replay.refresh_final_values(mem, self._value_fn(state.policy_params))
         return state.replace(replay=replay.refresh_vtbc(mem, hp.vracer.gamma))
 
