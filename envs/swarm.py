@@ -329,7 +329,12 @@ class SwarmEnv:
 
     @property
     def obs_dim(self) -> int:
-        return 5 * self.params.num_neighbours
+        return self.neighbour_features * self.params.num_neighbours
+
+    @property
+    def neighbour_features(self) -> int:
+        """Features per neighbour in the feature-major observation (networks.NeighbourEncoder)."""
+        return 5
 
     @property
     def act_dim(self) -> int:

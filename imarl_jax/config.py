@@ -87,6 +87,11 @@ class NetworkConfig:
     reward_width: int = spec(64, low=1)
     reward_depth: int = spec(2, low=1)
     output_scale: float = spec(0.001, low=0.0, doc="output-layer weights are scaled by this at initialisation")
+    policy_encoder: str = spec("mlp", choices=("mlp", "neighbours"),
+                               doc="mlp: SPEC 3's network on the whole observation; neighbours: a shared "
+                                   "per-neighbour MLP averaged over the neighbours first (swarm only)")
+    encoder_width: int = spec(64, low=1)
+    encoder_depth: int = spec(2, low=1)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -136,6 +141,9 @@ class Config:
     reward: RewardConfig = dataclasses.field(default_factory=RewardConfig)
 
     def validate(self, prefix: str) -> None:
+        if self.networks.policy_encoder == "neighbours" and not getattr(self.env.make(), "neighbour_features", 0):
+            raise ConfigError(f"networks.policy_encoder: neighbours needs an observation of neighbours "
+                              f"(env swarm), not env {self.env.name}")
         if self.gcl.enabled and self.reward.from_run is not None:
             raise ConfigError("reward.from: a frozen learned reward needs gcl.enabled: false")
         if self.gcl.enabled:

@@ -43,9 +43,10 @@ def rollout_policy(trainer, params, scaler, key: jax.Array, num_episodes: int, r
 
         def step(carry, kk):
             state, obs = carry
-            action = _act(trainer, params, scaler, obs, jax.random.fold_in(kk, 1), sample)  # kk stays the env's
+            action, std = _act(trainer, params, scaler, obs, jax.random.fold_in(kk, 1), sample)  # kk stays the env's
             new, new_obs, reward, terminated, truncated, info = env.step(state, action, kk)
-            out = {"reward": reward, "done": jnp.any(terminated | truncated), **info}
+            out = {"reward": reward, "done": jnp.any(terminated | truncated), **info,
+                   **_action_diagnostics(trainer, action, std)}
             if record:
                 out.update(obs=obs, action=action, positions=getattr(state, "positions", obs),
                            headings=getattr(state, "headings", obs))
@@ -58,11 +59,26 @@ def rollout_policy(trainer, params, scaler, key: jax.Array, num_episodes: int, r
 
 
 def _act(trainer, params, scaler, obs, key, sample: bool):
+    """(action, policy std) for the observations."""
     _, mean, std = trainer.network.apply(params, scaler.apply(obs))
     p = trainer.policy
     if sample:
-        return distributions.sample(p.kind, key, mean, std, p.low, p.high)
-    return distributions.mode(p.kind, mean, p.low, p.high)
+        return distributions.sample(p.kind, key, mean, std, p.low, p.high), std
+    return distributions.mode(p.kind, mean, p.low, p.high), std
+
+
+def _action_diagnostics(trainer, action, std) -> dict:
+    """Per step: the fraction of action components on a bound of the box, and the policy std in
+    units of the box's half-width (averaged over agents and dimensions). A policy whose std is
+    several half-widths acts almost bang-bang, whatever its mean (RESULTS, session 14)."""
+    p = trainer.policy
+    half_range = 0.5 * (p.high - p.low)
+    at_bound = (action <= p.low) | (action >= p.high)
+    return {"action_at_bound": jnp.mean(at_bound.astype(jnp.float32)),
+            "policy_std": jnp.mean(std) / half_range}
+
+
+ACTION_DIAGNOSTICS = ("action_at_bound", "policy_std")
 
 
 def summarise(traj: dict) -> dict:
@@ -74,7 +90,7 @@ def summarise(traj: dict) -> dict:
     out = {"episodes": int(reward.shape[0]), "return_mean": float(returns.mean()),
            "return_std": float(returns.std()), "returns": returns.tolist(),
            "length_mean": float(alive.sum(axis=1).mean())}
-    for key in swarm.ORDER_PARAMETERS:  # present in swarm rollouts
+    for key in swarm.ORDER_PARAMETERS + ACTION_DIAGNOSTICS:  # order parameters: swarm rollouts only
         if key in traj:
             per_episode = (np.asarray(traj[key]) * alive).sum(axis=1) / alive.sum(axis=1)
             out[key] = per_episode.tolist()
@@ -140,7 +156,7 @@ def evaluate_in_gymnasium(run_dir: str, gym_id: str, seed_index: int = 0, episod
         raise ConfigError(f"--gymnasium: {gym_id} does not match the run's environment {trainer.env.name!r}"
                           + (f" (use {expected})" if expected else " (not a MuJoCo task)"))
 
-    act = jax.jit(lambda obs, k: _act(trainer, params, scaler, obs[None].astype(jnp.float32), k, sample)[0])
+    act = jax.jit(lambda obs, k: _act(trainer, params, scaler, obs[None].astype(jnp.float32), k, sample)[0][0])
     base, steps = jax.random.PRNGKey(key), iter(range(1 << 62))
     returns = referee.gymnasium_returns(lambda o: np.asarray(act(o, jax.random.fold_in(base, next(steps)))),
                                         gym_id, episodes, seed=key)

@@ -29,17 +29,39 @@ class MLP(nn.Module):
         return x
 
 
+class NeighbourEncoder(nn.Module):
+    """Swarm observation [..., F K] (feature-major: K values of feature 1, then of feature 2, ...)
+    -> [..., widths[-1]]: one MLP shared by the K neighbours, averaged over them (Deep Sets).
+
+    Why: the zone model that makes the demonstrations is a sum over neighbours of a function of
+    each one's relative position and heading; a plain MLP on the 5 K distance-sorted features has
+    to learn that function once per rank (RESULTS, session 14)."""
+    features: int                     # per neighbour (5 on the swarm)
+    widths: Sequence[int] = (64, 64)
+
+    @nn.compact
+    def __call__(self, obs):
+        k = obs.shape[-1] // self.features
+        per_neighbour = jnp.swapaxes(obs.reshape(obs.shape[:-1] + (self.features, k)), -1, -2)  # [..., K, F]
+        return jnp.mean(MLP(self.widths)(per_neighbour), axis=-2)
+
+
 class PolicyValue(nn.Module):
-    """obs [..., D] -> (value [...], mean [..., A], std [..., A])."""
+    """obs [..., D] -> (value [...], mean [..., A], std [..., A]). With `neighbour_features` F > 0
+    the observation first goes through a `NeighbourEncoder` of `encoder_widths`."""
     act_dim: int
     action_low: float
     action_high: float
     initial_std: float  # sigma0 in action units
     widths: Sequence[int] = (128, 128)
     output_scale: float = 1e-3
+    neighbour_features: int = 0
+    encoder_widths: Sequence[int] = (64, 64)
 
     @nn.compact
     def __call__(self, obs):
+        if self.neighbour_features:
+            obs = NeighbourEncoder(self.neighbour_features, self.encoder_widths)(obs)
         h = MLP(self.widths)(obs)
         out = nn.Dense(1 + 2 * self.act_dim, kernel_init=_scaled_init(self.output_scale))(h)
         value = out[..., 0]

@@ -479,11 +479,14 @@ def make_train(config: Config, load_data: bool = True) -> Trainer:
     env = config.env.make()
     v = config.vracer
     half_range = 0.5 * (env.action_high - env.action_low)
+    encodes_neighbours = config.networks.policy_encoder == "neighbours"  # validated: the env has neighbours
     network = networks.PolicyValue(
         act_dim=env.act_dim, action_low=env.action_low, action_high=env.action_high,
         initial_std=v.initial_std * half_range,
         widths=(config.networks.policy_width,) * config.networks.policy_depth,
-        output_scale=config.networks.output_scale)
+        output_scale=config.networks.output_scale,
+        neighbour_features=env.neighbour_features if encodes_neighbours else 0,
+        encoder_widths=(config.networks.encoder_width,) * config.networks.encoder_depth)
     policy = vracer.Policy(apply=network.apply, kind=v.distribution, low=env.action_low, high=env.action_high)
     updates = max(1, int(round(config.train.updates_per_step * config.train.num_envs)))
     info_keys = tuple(getattr(env, "info_keys", ()))  # per-step metrics the environment reports

@@ -26,12 +26,21 @@ def test_defaults_and_overrides():
     ("env.num_fish=1", "env.num_fish: 1 is out of range"),
     ("replay.start_size=10000000", "replay.start_size: 10000000 is out of range"),
     ("vracer=3", "vracer: expected a mapping"),
+    ("networks.policy_encoder=deepsets", "networks.policy_encoder: 'deepsets' is not allowed; choose one of"),
 ])
 def test_bad_values_name_the_key(override, message):
     with pytest.raises(ConfigError) as err:
         cfg.from_dict(cfg.apply_overrides({}, [override]))
     assert message in str(err.value)
     assert "\n" not in str(err.value)
+
+
+def test_the_neighbour_encoder_needs_an_observation_of_neighbours():
+    c = cfg.from_dict({"networks": {"policy_encoder": "neighbours"}})
+    assert c.networks.policy_encoder == "neighbours"
+    with pytest.raises(ConfigError, match="networks.policy_encoder: neighbours needs an observation of neighbours "
+                                          r"\(env swarm\), not env swimmer"):
+        cfg.from_dict({"env": {"name": "swimmer"}, "networks": {"policy_encoder": "neighbours"}})
 
 
 def test_files(tmp_path):

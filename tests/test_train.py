@@ -269,3 +269,19 @@ def test_sigint_stops_after_the_chunk_with_a_checkpoint(tmp_path):
     assert summary["stopped_by"] == "SIGINT" and not summary["finished"]
     assert 0 < summary["env_steps"] == checkpoint.latest_step(str(out)) < 1000000
     assert f"stopped by SIGINT (continue with --resume {out})" in stderr
+
+
+def test_action_diagnostics_count_bounds_and_scale_std_by_the_half_width():
+    from types import SimpleNamespace
+    trainer = SimpleNamespace(policy=SimpleNamespace(low=-0.5, high=1.5))  # half-width 1, centre 0.5
+    action = np.array([[-0.5, 0.2], [1.5, 1.5], [0.0, 1.49]], np.float32)  # 3 of 6 on a bound
+    std = np.array([[0.5, 1.0], [2.0, 4.0], [1.0, 3.5]], np.float32)
+    d = jax.device_get(evaluate._action_diagnostics(trainer, jnp.asarray(action), jnp.asarray(std)))
+    assert float(d["action_at_bound"]) == 0.5
+    np.testing.assert_allclose(float(d["policy_std"]), std.astype(np.float64).mean(), rtol=1e-6)
+    # In a rollout summary they become per-episode means over the steps alive.
+    traj = {"reward": np.zeros((2, 3, 1)), "done": np.array([[0, 1, 0], [0, 0, 1]], bool),
+            "action_at_bound": np.array([[0.2, 0.4, 1.0], [0.0, 0.3, 0.6]]), "policy_std": np.ones((2, 3))}
+    out = evaluate.summarise(traj)
+    np.testing.assert_allclose(out["action_at_bound"], [0.3, 0.3])
+    assert out["policy_std_mean"] == 1.0
