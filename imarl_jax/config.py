@@ -78,6 +78,8 @@ class VracerConfig:
     initial_std: float = spec(0.5, low=0.0, low_open=True,
                               doc="sigma0 as a fraction of the action half-range (swarm: 2 degrees = half of 4)")
     log_rho_clip: float = spec(7.0, low=0.0, low_open=True)
+    mean_penalty: float = spec(0.0, low=0.0, doc="lambda of a loss on a policy mean outside the action box "
+                               "(not in SPEC; 0 = off): lambda sum_a max(0, |m - centre| / half_range - 1)^2")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -50,9 +50,9 @@ class PolicyValue(nn.Module):
     """obs [..., D] -> (value [...], mean [..., A], std [..., A]). With `neighbour_features` F > 0
     the observation first goes through a `NeighbourEncoder` of `encoder_widths`."""
     act_dim: int
-    action_low: float
+    action_low: float   # the box whose centre offsets the mean (for the squashed normal: u's, [-1, 1])
     action_high: float
-    initial_std: float  # sigma0 in action units
+    initial_std: float  # sigma0 in the units of the mean
     widths: Sequence[int] = (128, 128)
     output_scale: float = 1e-3
     neighbour_features: int = 0

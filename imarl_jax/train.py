@@ -480,14 +480,21 @@ def make_train(config: Config, load_data: bool = True) -> Trainer:
     v = config.vracer
     half_range = 0.5 * (env.action_high - env.action_low)
     encodes_neighbours = config.networks.policy_encoder == "neighbours"  # validated: the env has neighbours
+    if v.distribution == "squashed_normal":
+        # Mean and std live in u = atanh((a - centre) / half_range): the box centre is u = 0, and near
+        # it a u-std of sigma0 is sigma0 half-widths of action (as the other kinds start).
+        mean_box, std0 = (-1.0, 1.0), v.initial_std
+    else:
+        mean_box, std0 = (env.action_low, env.action_high), v.initial_std * half_range
     network = networks.PolicyValue(
-        act_dim=env.act_dim, action_low=env.action_low, action_high=env.action_high,
-        initial_std=v.initial_std * half_range,
+        act_dim=env.act_dim, action_low=mean_box[0], action_high=mean_box[1],
+        initial_std=std0,
         widths=(config.networks.policy_width,) * config.networks.policy_depth,
         output_scale=config.networks.output_scale,
         neighbour_features=env.neighbour_features if encodes_neighbours else 0,
         encoder_widths=(config.networks.encoder_width,) * config.networks.encoder_depth)
-    policy = vracer.Policy(apply=network.apply, kind=v.distribution, low=env.action_low, high=env.action_high)
+    policy = vracer.Policy(apply=network.apply, kind=v.distribution, low=env.action_low, high=env.action_high,
+                           mean_penalty=v.mean_penalty)
     updates = max(1, int(round(config.train.updates_per_step * config.train.num_envs)))
     info_keys = tuple(getattr(env, "info_keys", ()))  # per-step metrics the environment reports
     demos = load_demo_data(config, env) if config.gcl.enabled and load_data else None

@@ -5,7 +5,10 @@ summed per-(t, agent) losses below, write V, V-tbc, rho, the near/far flag and t
 back to the sampled entries, and advance the ReF-ER schedules. Gradients (as losses to minimise):
 - value:  0.5 (Vtbc_t - V)^2 with Vtbc_t = V + min(1, rho)(Qret_t - V) held fixed;
 - policy: -beta (Qret_t - V) rho, only for near-policy samples (1/c < rho < c);
-- penalty: (1 - beta) KL(mu || pi), always.
+- penalty: (1 - beta) KL(mu || pi), always;
+- optional, not in SPEC (`vracer.mean_penalty` lambda, default 0): lambda sum_a max(0, |m_a - centre| /
+  half_range - 1)^2, which pulls a clipped normal's mean back towards the box: far outside it the
+  boundary mass is ~1 and the log-density has almost no gradient left (RESULTS, session 14).
 """
 
 from __future__ import annotations
@@ -57,6 +60,14 @@ class Policy:
     kind: str = struct.field(pytree_node=False)
     low: float = struct.field(pytree_node=False)
     high: float = struct.field(pytree_node=False)
+    mean_penalty: float = struct.field(pytree_node=False, default=0.0)
+
+
+def mean_outside_box(policy: Policy, mean: jax.Array) -> jax.Array:
+    """sum_a max(0, |m_a - centre| / half_range - 1)^2 [...]: zero while the mean is inside the box."""
+    centre, half = 0.5 * (policy.high + policy.low), 0.5 * (policy.high - policy.low)
+    excess = jnp.maximum(0.0, jnp.abs(mean - centre) / half - 1.0)
+    return jnp.sum(excess * excess, axis=-1)
 
 
 def schedules(hp: HParams, num_updates: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -87,6 +98,8 @@ def sample_losses(params, policy: Policy, batch: replay.Batch, gamma, beta, cuto
     policy_loss = -jnp.where(near, beta * (q_ret - value_fixed) * rho, 0.0)
     penalty = (1.0 - beta) * distributions.kl(policy.kind, batch.mu_mean, batch.mu_std, mean, std,
                                               policy.low, policy.high)
+    if policy.mean_penalty:
+        penalty = penalty + policy.mean_penalty * mean_outside_box(policy, mean)
     aux = {"value": value_fixed, "vtbc": vtbc, "rho": rho_fixed, "far": ~near,
            "pi_mean": jax.lax.stop_gradient(mean), "pi_std": jax.lax.stop_gradient(std)}
     return value_loss + policy_loss + penalty, aux

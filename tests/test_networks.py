@@ -3,10 +3,11 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from envs import swarm
 from imarl_jax import config as cfg
-from imarl_jax import networks, train
+from imarl_jax import distributions, networks, train
 
 
 def test_neighbour_encoder_is_a_shared_network_averaged_over_neighbours():
@@ -40,3 +41,22 @@ def test_the_policy_config_switch_builds_the_encoder_into_the_policy():
     assert value.shape == (6,) and mean.shape == std.shape == (6, 2)
     plain = train.make_train(cfg.from_dict({"env": {"name": "swarm", "num_fish": 6, "num_neighbours": 3}}), load_data=False)
     assert plain.network.neighbour_features == 0  # SPEC 3's network by default
+
+
+@pytest.mark.parametrize("kind", ["clipped_normal", "squashed_normal"])
+def test_the_initial_policy_explores_sigma0_half_widths_in_any_box(kind):
+    """SPEC 3: the initial std is sigma0 (swarm: 2 degrees, half the bound). The squashed normal's
+    std lives before the tanh: scaled by the half-width too it explored 14 times less on the swarm."""
+    config = cfg.from_dict({"env": {"name": "swarm", "num_fish": 6, "num_neighbours": 3},
+                            "vracer": {"distribution": kind, "initial_std": 0.5}})
+    trainer = train.make_train(config, load_data=False)
+    env, policy = trainer.env, trainer.policy
+    obs = jax.random.normal(jax.random.PRNGKey(0), (env.num_agents, env.obs_dim))
+    params = trainer.network.init(jax.random.PRNGKey(1), obs)
+    _, mean, std = trainer.network.apply(params, obs)
+    keys = jax.random.split(jax.random.PRNGKey(2), 4000)
+    actions = jax.vmap(lambda k: distributions.sample(kind, k, mean, std, policy.low, policy.high))(keys)
+    half_range = 0.5 * (env.action_high - env.action_low)
+    spread = float(jnp.std(actions)) / half_range
+    assert 0.38 < spread < 0.52, spread  # 0.5 less what clipping or tanh takes off
+    np.testing.assert_allclose(float(jnp.mean(actions)) / half_range, 0.0, atol=0.02)
