@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import os
 import time
 from typing import Any, Sequence
@@ -291,9 +292,10 @@ def record_from_run(run_dir: str, out: str, episodes: int, seed_index: int = 0, 
 
 
 def swarm_summary(demos: Demos, from_step: int = 0) -> dict:
-    """Order parameters and school geometry (`swarm.ORDER_PARAMETERS`) of swarm episodes, each
-    averaged over its steps from `from_step` on, then mean and spread over the episodes: tells a
-    tight mill from a wide one of the same rotation (RESULTS session 13)."""
+    """Order parameters and school geometry (`swarm.ORDER_PARAMETERS`) of swarm episodes, and the
+    fraction of action components on the box's bound (as `evaluate` reports it), each averaged
+    over its steps from `from_step` on, then mean and spread over the episodes: tells a tight mill
+    from a wide one of the same rotation (RESULTS session 13)."""
     if "positions" not in demos.extras:
         raise DemoFileError("not swarm episodes: no positions and headings recorded")
     steps = demos.obs.shape[1]
@@ -304,8 +306,10 @@ def swarm_summary(demos: Demos, from_step: int = 0) -> dict:
     t = np.arange(steps)[None, :]
     mask = (t >= from_step) & (t < demos.lengths[:, None])
     out: dict[str, Any] = {"episodes": demos.num_episodes, "from_step": from_step}
-    for key in swarm.ORDER_PARAMETERS:
-        per_episode = (np.asarray(per_step[key]) * mask).sum(axis=1) / mask.sum(axis=1)
+    bound = math.radians(demos.meta.get("env", {}).get("max_turn_deg", swarm.SwarmParams().max_turn_deg))
+    at_bound = (np.abs(demos.actions) >= np.float32(bound) * (1 - 1e-4)).mean(axis=(2, 3))  # [K, T]; float error
+    for key, value in [(k, np.asarray(per_step[k])) for k in swarm.ORDER_PARAMETERS] + [("action_at_bound", at_bound)]:
+        per_episode = (value * mask).sum(axis=1) / mask.sum(axis=1)
         out[key] = round(float(per_episode.mean()), 4)
         out[f"{key}_std"] = round(float(per_episode.std()), 4)
     return out

@@ -57,6 +57,9 @@ def test_summary_averages_order_and_geometry_from_a_step_on(demo_file, capsys):
     assert out["school_radius_std"] == pytest.approx(radius.std(), rel=1e-2, abs=1e-4)
     assert out["nearest_distance"] == pytest.approx(spacing.mean(), rel=1e-3)
     assert out["rotation"] == pytest.approx(d.extras["rotation"][:, 10:].mean(-1).mean(), abs=1e-4)
+    bound = np.deg2rad(4.0)  # the demos' env.max_turn_deg
+    at_bound = (np.abs(d.actions[:, 10:].astype(np.float64)) >= bound * (1 - 1e-4)).mean(axis=(2, 3)).mean(-1)
+    assert 0 < out["action_at_bound"] == pytest.approx(at_bound.mean(), abs=1e-4)
     demos.main(["summary", demo_file, demo_file, "--from-step", "10"])
     lines = capsys.readouterr().out.strip().splitlines()
     assert len(lines) == 2 and '"school_radius"' in lines[0]
