@@ -146,6 +146,9 @@ class Config:
         if self.networks.policy_encoder == "neighbours" and not getattr(self.env.make(), "neighbour_features", 0):
             raise ConfigError(f"networks.policy_encoder: neighbours needs an observation of neighbours "
                               f"(env swarm), not env {self.env.name}")
+        if self.vracer.mean_penalty and self.vracer.distribution == "squashed_normal":
+            raise ConfigError("vracer.mean_penalty: only for a mean in action units (clipped_normal or normal); "
+                              "the squashed normal's mean lives before the tanh")
         if self.gcl.enabled and self.reward.from_run is not None:
             raise ConfigError("reward.from: a frozen learned reward needs gcl.enabled: false")
         if self.gcl.enabled:

@@ -27,6 +27,7 @@ def test_defaults_and_overrides():
     ("replay.start_size=10000000", "replay.start_size: 10000000 is out of range"),
     ("vracer=3", "vracer: expected a mapping"),
     ("networks.policy_encoder=deepsets", "networks.policy_encoder: 'deepsets' is not allowed; choose one of"),
+    ("vracer.mean_penalty=-1", "vracer.mean_penalty: -1.0 is out of range; must be >= 0.0"),
 ])
 def test_bad_values_name_the_key(override, message):
     with pytest.raises(ConfigError) as err:
@@ -41,6 +42,12 @@ def test_the_neighbour_encoder_needs_an_observation_of_neighbours():
     with pytest.raises(ConfigError, match="networks.policy_encoder: neighbours needs an observation of neighbours "
                                           r"\(env swarm\), not env swimmer"):
         cfg.from_dict({"env": {"name": "swimmer"}, "networks": {"policy_encoder": "neighbours"}})
+
+
+def test_the_mean_penalty_needs_a_mean_in_action_units():
+    assert cfg.from_dict({"vracer": {"mean_penalty": 1.0}}).vracer.mean_penalty == 1.0
+    with pytest.raises(ConfigError, match="vracer.mean_penalty: only for a mean in action units"):
+        cfg.from_dict({"vracer": {"mean_penalty": 1.0, "distribution": "squashed_normal"}})
 
 
 def test_files(tmp_path):
