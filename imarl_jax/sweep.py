@@ -6,10 +6,11 @@
 A grid point is one combination of the swept values. Keys in `TRACED` are leaves of the traced
 `train.HParams`, so all their combinations (times the seeds) run as one batch axis of one
 compiled program. Every other key changes array shapes or the program (widths, capacities, E) and
-makes a group: the groups run one after another, each in its own sub-directory of the run. Two
+makes a group: the groups run one after another, each in its own sub-directory of the run. Some
 traced keys have a static part: `gcl.reward_every` values run on the schedule of their greatest
-common divisor (each point masks the updates that are not its own) and the minibatch sizes
-`gcl.demo_batch` / `gcl.background_batch` compile at their maximum and mask the rest.
+common divisor (each point masks the updates that are not its own), the minibatch sizes
+`gcl.demo_batch` / `gcl.background_batch` compile at their maximum and mask the rest, and
+`vracer.mean_penalty` compiles its loss term when any point's lambda is above 0 (0 adds nothing).
 """
 
 from __future__ import annotations
@@ -28,12 +29,14 @@ from imarl_jax.config import Config, apply_overrides, from_dict
 
 TRACED = {
     "vracer.gamma", "vracer.learning_rate", "vracer.cutoff", "vracer.target_off_policy", "vracer.beta",
-    "vracer.annealing", "gcl.learning_rate", "gcl.weight_temperature", "gcl.reward_every", "gcl.demo_batch",
+    "vracer.annealing", "vracer.mean_penalty", "gcl.learning_rate", "gcl.weight_temperature", "gcl.reward_every", "gcl.demo_batch",
     "gcl.background_batch", "gcl.weight_decay",
 }
 # Traced keys whose static config value must cover every point of a group.
-_STATIC_COVER = {"gcl.reward_every": lambda values: math.gcd(*values),
-                 "gcl.demo_batch": max, "gcl.background_batch": max}
+_STATIC_COVER = {"gcl.reward_every": lambda values: math.gcd(*map(int, values)),
+                 "gcl.demo_batch": lambda values: max(map(int, values)),
+                 "gcl.background_batch": lambda values: max(map(int, values)),
+                 "vracer.mean_penalty": max}  # the group's loss has the term if any point uses it
 
 
 @dataclasses.dataclass(frozen=True)
@@ -101,7 +104,7 @@ def plan(data: dict, grid: dict[str, list]) -> list[Group]:
         points = [dict(zip(traced, c)) for c in itertools.product(*traced.values())] if traced else [{}]
         point_configs = [from_dict(apply_overrides(data, [override(k, v) for k, v in {**fixed, **p}.items()]))
                          for p in points]
-        cover = {k: _STATIC_COVER[k]([int(p[k]) for p in points]) for k in traced if k in _STATIC_COVER}
+        cover = {k: _STATIC_COVER[k]([p[k] for p in points]) for k in traced if k in _STATIC_COVER}
         config = from_dict(apply_overrides(data, [override(k, v) for k, v in {**fixed, **cover}.items()]))
         name = "group_" + str(index) if static else "."
         groups.append(Group(name=name, static=fixed, config=config, points=points, point_configs=point_configs))

@@ -494,7 +494,7 @@ def make_train(config: Config, load_data: bool = True) -> Trainer:
         neighbour_features=env.neighbour_features if encodes_neighbours else 0,
         encoder_widths=(config.networks.encoder_width,) * config.networks.encoder_depth)
     policy = vracer.Policy(apply=network.apply, kind=v.distribution, low=env.action_low, high=env.action_high,
-                           mean_penalty=v.mean_penalty)
+                           penalises_mean=v.mean_penalty > 0)
     updates = max(1, int(round(config.train.updates_per_step * config.train.num_envs)))
     info_keys = tuple(getattr(env, "info_keys", ()))  # per-step metrics the environment reports
     demos = load_demo_data(config, env) if config.gcl.enabled and load_data else None

@@ -32,13 +32,15 @@ class HParams:
     target_off_policy: jax.Array
     beta: jax.Array
     annealing: jax.Array
+    mean_penalty: jax.Array  # lambda of the optional mean-outside-the-box loss (0: off)
 
     @classmethod
     def from_config(cls, vracer_config) -> "HParams":
         c = vracer_config
         f = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
         return cls(gamma=f(c.gamma), learning_rate=f(c.learning_rate), cutoff=f(c.cutoff),
-                   target_off_policy=f(c.target_off_policy), beta=f(c.beta), annealing=f(c.annealing))
+                   target_off_policy=f(c.target_off_policy), beta=f(c.beta), annealing=f(c.annealing),
+                   mean_penalty=f(c.mean_penalty))
 
 
 @struct.dataclass
@@ -60,7 +62,9 @@ class Policy:
     kind: str = struct.field(pytree_node=False)
     low: float = struct.field(pytree_node=False)
     high: float = struct.field(pytree_node=False)
-    mean_penalty: float = struct.field(pytree_node=False, default=0.0)
+    # Whether the loss has the mean-outside-the-box term at all; its lambda is traced
+    # (`HParams.mean_penalty`), so a sweep over it is one program.
+    penalises_mean: bool = struct.field(pytree_node=False, default=False)
 
 
 def mean_outside_box(policy: Policy, mean: jax.Array) -> jax.Array:
@@ -82,7 +86,8 @@ def next_beta(beta, learning_rate, off_policy_fraction, target_off_policy):
     return jnp.where(off_policy_fraction > target_off_policy, shrunk, shrunk + learning_rate)
 
 
-def sample_losses(params, policy: Policy, batch: replay.Batch, gamma, beta, cutoff, log_rho_clip: float):
+def sample_losses(params, policy: Policy, batch: replay.Batch, gamma, beta, cutoff, log_rho_clip: float,
+                  mean_penalty=0.0):
     """Per-(t, agent) losses [B, N] and the quantities written back to replay."""
     value, mean, std = policy.apply(params, batch.obs)
     log_pi = distributions.log_prob(policy.kind, batch.action, mean, std, policy.low, policy.high)
@@ -98,8 +103,8 @@ def sample_losses(params, policy: Policy, batch: replay.Batch, gamma, beta, cuto
     policy_loss = -jnp.where(near, beta * (q_ret - value_fixed) * rho, 0.0)
     penalty = (1.0 - beta) * distributions.kl(policy.kind, batch.mu_mean, batch.mu_std, mean, std,
                                               policy.low, policy.high)
-    if policy.mean_penalty:
-        penalty = penalty + policy.mean_penalty * mean_outside_box(policy, mean)
+    if policy.penalises_mean:
+        penalty = penalty + mean_penalty * mean_outside_box(policy, mean)
     aux = {"value": value_fixed, "vtbc": vtbc, "rho": rho_fixed, "far": ~near,
            "pi_mean": jax.lax.stop_gradient(mean), "pi_std": jax.lax.stop_gradient(std)}
     return value_loss + policy_loss + penalty, aux
@@ -111,7 +116,8 @@ def update(params, opt_state, mem: replay.ReplayMemory, refer: ReferState, key: 
     batch = replay.sample(mem, key, batch_size)
 
     def loss_fn(p):
-        losses, aux = sample_losses(p, policy, batch, hp.gamma, refer.beta, refer.cutoff, log_rho_clip)
+        losses, aux = sample_losses(p, policy, batch, hp.gamma, refer.beta, refer.cutoff, log_rho_clip,
+                                     hp.mean_penalty)
         return jnp.sum(losses), aux  # summed over the B x N samples of the minibatch
 
     (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)

@@ -37,6 +37,16 @@ def test_plan_splits_traced_and_static_values():
     assert g.point_configs[-1].gcl.demo_batch == 16 and g.point_configs[0].vracer.learning_rate == 1e-4
 
 
+def test_mean_penalty_is_traced_and_its_term_compiled_when_any_point_uses_it():
+    (g,) = sweep.plan(tiny_data(), sweep.parse_sweeps(["vracer.mean_penalty=0,1.5"]))
+    assert [p["vracer.mean_penalty"] for p in g.points] == [0, 1.5]
+    assert g.config.vracer.mean_penalty == 1.5  # the group's program has the term
+    assert [c.vracer.mean_penalty for c in g.point_configs] == [0, 1.5]  # each point's traced lambda
+    from imarl_jax import train
+    hp = [train.hparams_of(c).vracer.mean_penalty for c in g.point_configs]
+    assert [float(x) for x in hp] == [0.0, 1.5]
+
+
 def test_plan_rejects_a_bad_value_before_compiling():
     with pytest.raises(cfg.ConfigError, match="vracer.gamma"):
         sweep.plan(tiny_data(), sweep.parse_sweeps(["vracer.gamma=0.9,2.0"]))

@@ -51,7 +51,7 @@ def test_mean_penalty_adds_only_the_squared_excess_outside_the_box():
     low, high = -0.5, 1.5  # centre 0.5, half-width 1
     apply = lambda p, obs: (0 * obs[..., 0], p["m"] + 0 * obs[..., :2], jnp.full(obs.shape[:-1] + (2,), 0.3))  # noqa: E731
     plain = vracer.Policy(apply=apply, kind="clipped_normal", low=low, high=high)
-    pulled = vracer.Policy(apply=apply, kind="clipped_normal", low=low, high=high, mean_penalty=2.0)
+    pulled = vracer.Policy(apply=apply, kind="clipped_normal", low=low, high=high, penalises_mean=True)
     batch = replay.Batch(rows=jnp.zeros(1, int), envs=jnp.zeros(1, int), obs=jnp.zeros((1, 1, 2)),
                          action=jnp.asarray([[[0.2, 0.4]]]), mu_mean=jnp.asarray([[[0.3, 0.5]]]),
                          mu_std=jnp.asarray([[[0.3, 0.3]]]), reward=jnp.asarray([[0.1]]),
@@ -59,10 +59,13 @@ def test_mean_penalty_adds_only_the_squared_excess_outside_the_box():
     for m, excess in [([0.4, 1.2], 0.0), ([2.5, 0.5], (2.0 - 1.0) ** 2), ([-3.5, 3.0], 3.0 ** 2 + 1.5 ** 2)]:
         params = {"m": jnp.asarray(m)}
         base, _ = vracer.sample_losses(params, plain, batch, 0.9, 0.3, 4.0, 7.0)
-        with_penalty, _ = vracer.sample_losses(params, pulled, batch, 0.9, 0.3, 4.0, 7.0)
+        with_penalty, _ = vracer.sample_losses(params, pulled, batch, 0.9, 0.3, 4.0, 7.0, jnp.float32(2.0))
         assert float(with_penalty[0, 0] - base[0, 0]) == pytest.approx(2.0 * excess, rel=1e-5, abs=1e-6)
+        # lambda is traced: 0 (a sweep point without the penalty, in a program that has the term) adds nothing.
+        unpulled, _ = vracer.sample_losses(params, pulled, batch, 0.9, 0.3, 4.0, 7.0, jnp.float32(0.0))
+        assert float(unpulled[0, 0]) == float(base[0, 0])
     # Its gradient points the mean back towards the box.
-    grad = jax.grad(lambda p: vracer.sample_losses(p, pulled, batch, 0.9, 0.3, 4.0, 7.0)[0].sum()
+    grad = jax.grad(lambda p: vracer.sample_losses(p, pulled, batch, 0.9, 0.3, 4.0, 7.0, 2.0)[0].sum()
                     - vracer.sample_losses(p, plain, batch, 0.9, 0.3, 4.0, 7.0)[0].sum())({"m": jnp.asarray([2.5, -1.0])})
     assert float(grad["m"][0]) > 0 and float(grad["m"][1]) < 0
 
