@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs import swarm
-from imarl_jax import distributions
+from imarl_jax import distributions, vracer
 from imarl_jax.config import cli_main
 
 
@@ -72,10 +72,9 @@ def _action_diagnostics(trainer, action, std) -> dict:
     units of the box's half-width (averaged over agents and dimensions). A policy whose std is
     several half-widths acts almost bang-bang, whatever its mean (RESULTS, session 14)."""
     p = trainer.policy
-    half_range = 0.5 * (p.high - p.low)
     at_bound = (action <= p.low) | (action >= p.high)
     return {"action_at_bound": jnp.mean(at_bound.astype(jnp.float32)),
-            "policy_std": jnp.mean(std) / half_range}
+            "policy_std": jnp.mean(vracer.std_in_half_widths(p, std))}
 
 
 ACTION_DIAGNOSTICS = ("action_at_bound", "policy_std")

@@ -75,6 +75,8 @@ class MetricSums:
 EPISODE_LOG = 256  # finished episodes recorded one by one per log interval (the means use all)
 
 
+SATURATION_ROWS = 1024  # newest replay rows whose behaviour policy the log's mean_at_bound describes
+
 REWARD_STATS = ("demo_return", "background_return", "log_z", "ess", "ess_z", "objective")
 
 
@@ -453,6 +455,17 @@ class Trainer:
         summary = jax.vmap(self.summarise)(states)
         return states.replace(metrics=jax.vmap(lambda _: self._zero_metrics())(states.env_steps)), summary
 
+    def _acting_saturation(self, mem: replay.ReplayMemory) -> dict:
+        """`vracer.saturation` of the behaviour policy over the newest SATURATION_ROWS rows of
+        replay (the acting policy on the states it visited lately), NaN before any row. Once per
+        log line, O(SATURATION_ROWS)."""
+        k = min(SATURATION_ROWS, mem.rows)
+        back = jnp.arange(k)
+        rows = (mem.cursor - 1 - back) % mem.rows
+        weight = jnp.broadcast_to((back < mem.size)[:, None, None], (k,) + mem.mu_mean.shape[1:3])
+        stats = vracer.saturation(self.policy, mem.mu_mean[rows], mem.mu_std[rows], weight.astype(jnp.float32))
+        return {key: jnp.where(mem.size > 0, v, jnp.nan) for key, v in stats.items()}
+
     def summarise(self, state: TrainState) -> dict:
         m = state.metrics
         per_episode = lambda x: jnp.where(m.episodes > 0, x / jnp.maximum(m.episodes, 1), jnp.nan)  # noqa: E731
@@ -464,6 +477,7 @@ class Trainer:
                "loss": jnp.where(m.updates > 0, m.loss / jnp.maximum(m.updates, 1), jnp.nan),
                "replay_size": state.replay.size * self.config.train.num_envs}
         out.update({k: per_episode(v) for k, v in m.info.items()})
+        out.update(self._acting_saturation(state.replay))
         out["episode_log"] = m.episode_log
         if state.gcl is not None:
             per_update = lambda x: jnp.where(m.reward_updates > 0, x / jnp.maximum(m.reward_updates, 1), jnp.nan)  # noqa: E731

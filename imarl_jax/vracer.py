@@ -74,6 +74,23 @@ def mean_outside_box(policy: Policy, mean: jax.Array) -> jax.Array:
     return jnp.sum(excess * excess, axis=-1)
 
 
+def std_in_half_widths(policy: Policy, std: jax.Array) -> jax.Array:
+    """The policy std in half-widths of the box (the squashed normal's std lives before the tanh,
+    where a u-std of sigma near u = 0 is sigma half-widths of action)."""
+    return std if policy.kind == "squashed_normal" else std / (0.5 * (policy.high - policy.low))
+
+
+def saturation(policy: Policy, mean: jax.Array, std: jax.Array, weight: jax.Array) -> dict:
+    """The fraction of mean-action components on a bound of the box and the mean std in
+    half-widths, over samples [..., A] weighted by `weight` [...]. Both high: a bang-bang policy,
+    whose clipped-normal mean outside the box has almost no gradient left (RESULTS, session 14)."""
+    action = distributions.mode(policy.kind, mean, policy.low, policy.high)
+    at_bound = ((action <= policy.low) | (action >= policy.high)).mean(axis=-1)
+    std = std_in_half_widths(policy, std).mean(axis=-1)
+    total = jnp.maximum(weight.sum(), 1e-12)
+    return {"mean_at_bound": jnp.sum(weight * at_bound) / total, "policy_std": jnp.sum(weight * std) / total}
+
+
 def schedules(hp: HParams, num_updates: jax.Array) -> tuple[jax.Array, jax.Array]:
     """eta_k = eta0 / (1 + A k), c_k = c0 / (1 + A k)."""
     decay = 1.0 + hp.annealing * num_updates.astype(jnp.float32)

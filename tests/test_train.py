@@ -218,8 +218,10 @@ def test_resume_continues_exactly_and_evaluate(tmp_path, capsys):
     seed0 = [r["wall_time"] for r in rows if r["seed"] == 0]
     assert seed0[1] == walls[40] and seed0[2] >= walls[40] and seed0 == sorted(seed0)  # training time goes on
     required = {"seed", "env_steps", "policy_updates", "episode_return", "beta", "off_policy_fraction",
-                "learning_rate", "wall_time", "rotation", "polarization", "school_radius", "nearest_distance"}
+                "learning_rate", "wall_time", "rotation", "polarization", "school_radius", "nearest_distance",
+                "mean_at_bound", "policy_std"}
     assert required <= set(rows[0])
+    assert rows[0]["mean_at_bound"] == 0.0 and rows[0]["policy_std"] == pytest.approx(0.5, rel=0.05)  # initial_std
     assert os.path.exists(tmp_path / "full" / "summary.json") and os.path.exists(tmp_path / "full" / "config.yaml")
     report = evaluate.evaluate_run(str(tmp_path / "full"), seed_index=1, episodes=3)
     assert report["seed"] == 1 and report["episodes"] == 3 and len(report["rotation"]) == 3
@@ -296,12 +298,24 @@ def test_sigint_stops_after_the_chunk_with_a_checkpoint(tmp_path):
 
 def test_action_diagnostics_count_bounds_and_scale_std_by_the_half_width():
     from types import SimpleNamespace
-    trainer = SimpleNamespace(policy=SimpleNamespace(low=-0.5, high=1.5))  # half-width 1, centre 0.5
+    policy = vracer.Policy(apply=None, kind="clipped_normal", low=-0.5, high=1.5)  # half-width 1, centre 0.5
+    trainer = SimpleNamespace(policy=policy)
     action = np.array([[-0.5, 0.2], [1.5, 1.5], [0.0, 1.49]], np.float32)  # 3 of 6 on a bound
     std = np.array([[0.5, 1.0], [2.0, 4.0], [1.0, 3.5]], np.float32)
     d = jax.device_get(evaluate._action_diagnostics(trainer, jnp.asarray(action), jnp.asarray(std)))
     assert float(d["action_at_bound"]) == 0.5
     np.testing.assert_allclose(float(d["policy_std"]), std.astype(np.float64).mean(), rtol=1e-6)
+    # Training logs the same of the behaviour means in replay, where a mean beyond the box counts
+    # as on the bound; rows of weight 0 (not yet written) do not count.
+    means = np.array([[-3.0, 0.2], [1.5, 9.0], [0.0, 1.49]], np.float32)
+    weight = np.array([1.0, 1.0, 0.0], np.float32)
+    t = jax.device_get(vracer.saturation(policy, jnp.asarray(means), jnp.asarray(std), jnp.asarray(weight)))
+    assert float(t["mean_at_bound"]) == 0.75
+    np.testing.assert_allclose(float(t["policy_std"]), std[:2].astype(np.float64).mean(), rtol=1e-6)
+    # The squashed normal's std lives before the tanh, already in half-widths.
+    squashed = vracer.Policy(apply=None, kind="squashed_normal", low=-4.0, high=4.0)
+    assert float(vracer.std_in_half_widths(squashed, jnp.float32(0.5))) == 0.5
+    assert float(vracer.std_in_half_widths(policy.replace(low=-4.0, high=4.0), jnp.float32(2.0))) == 0.5
     # In a rollout summary they become per-episode means over the steps alive.
     traj = {"reward": np.zeros((2, 3, 1)), "done": np.array([[0, 1, 0], [0, 0, 1]], bool),
             "action_at_bound": np.array([[0.2, 0.4, 1.0], [0.0, 0.3, 0.6]]), "policy_std": np.ones((2, 3))}
