@@ -24,7 +24,7 @@ for line in open(sys.argv[1]):
     r = json.loads(line)
     rows[(r.get("point", 0), r["seed"])] = r
 for (p, s), r in sorted(rows.items()):
-    keys = ("env_steps", "rotation", "polarization", "school_radius", "demo_return", "background_return", "ess", "wall_time")
+    keys = ("env_steps", "rotation", "polarization", "school_radius", "mean_at_bound", "policy_std", "demo_return", "background_return", "ess", "wall_time")
     print(f"point {p} seed {s}: " + " ".join(f"{k}={r[k]:.4g}" for k in keys if isinstance(r.get(k), (int, float))))
 EOF
   if [ -d "$run" ] && [ -n "$OUT" ]; then
