@@ -10,6 +10,8 @@ state and keys, so they can be jitted, vmapped and passed to `jax.jit` as static
 Per-agent arrays have a leading agent axis `[N, ...]` (N = 1 for single-agent tasks); `reward`,
 `terminated` and `truncated` are `[N]`. Episodes are truncated at `episode_length` steps; resetting
 is the caller's job, so the real final observation of a truncated episode is always available.
+`fixed_length` says that no episode ever terminates early: every episode started by `reset` ends
+truncated after exactly `episode_length` steps (the trainer then resets on a schedule).
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ class Environment(Protocol):
     action_low: float
     action_high: float
     episode_length: int
+    fixed_length: bool
 
     def reset(self, key: jax.Array) -> tuple[Any, jax.Array]: ...
 

@@ -151,6 +151,10 @@ class LocomotionEnv:
         return self.params.episode_length
 
     @property
+    def fixed_length(self) -> bool:
+        return self.task.healthy_z is None  # Swimmer never terminates; Hopper and Walker2d fall
+
+    @property
     def dt(self) -> float:
         return float(self.models[0].opt.timestep) * self.task.frame_skip
 

@@ -353,6 +353,10 @@ class SwarmEnv:
         return self.params.episode_length
 
     @property
+    def fixed_length(self) -> bool:
+        return True  # nothing terminates a school
+
+    @property
     def info_keys(self) -> tuple[str, ...]:
         """The per-step metrics of `step`'s info (training logs their episode averages)."""
         return ORDER_PARAMETERS

@@ -253,17 +253,30 @@ class Trainer:
         truncated = jnp.any(truncated, axis=-1) & ~terminated
         done = terminated | truncated
         next_scaled = state.scaler.apply(next_obs)
-        final_value = self.network.apply(state.policy_params, next_scaled)[0]  # V of the real final state
+
+        def episode_ends(env_state):
+            """V of the real final states, and the automatic reset of the finished environments
+            (the transition stored below keeps the real final state)."""
+            final_value = self.network.apply(state.policy_params, next_scaled)[0]
+            reset_state, reset_obs = jax.vmap(env.reset)(jax.random.split(k_reset, e))
+            pick = lambda fresh, old: jnp.where(done.reshape((-1,) + (1,) * (old.ndim - 1)), fresh, old)  # noqa: E731
+            return final_value, jax.tree_util.tree_map(pick, reset_state, env_state), pick(reset_obs, next_obs)
+
+        if env.fixed_length:
+            # Every episode ends at the same iteration (all start at init, none terminates), so
+            # whether any ends is a function of the unbatched step: a real branch under the seed
+            # vmap, which skips the reset (a fifth of the iteration's operations on the swarm)
+            # and the final-state V on the other episode_length - 1 steps. Bitwise the same: a
+            # final value is only kept in replay on truncated steps.
+            final_value, env_state, obs = jax.lax.cond(
+                (step + 1) % env.episode_length == 0, episode_ends,
+                lambda s: (jnp.zeros(value.shape, value.dtype), s, next_obs), env_state)
+        else:
+            final_value, env_state, obs = episode_ends(env_state)
         stored_reward = self._replay_reward(state, scaled, action, reward)
         mem = replay.insert(state.replay, scaled, action, mean, std, stored_reward, value, terminated, truncated,
                             next_scaled, final_value, row=step % state.replay.rows)  # == cursor, unbatched
         tracker, metrics = self._track(state.episodes, state.metrics, reward, info, done, state.env_steps + e)
-
-        # Automatic reset: the stored transition above already holds the real final state.
-        reset_state, reset_obs = jax.vmap(env.reset)(jax.random.split(k_reset, e))
-        pick = lambda fresh, old: jnp.where(done.reshape((-1,) + (1,) * (old.ndim - 1)), fresh, old)  # noqa: E731
-        env_state = jax.tree_util.tree_map(pick, reset_state, env_state)
-        obs = pick(reset_obs, next_obs)
         state = state.replace(replay=mem, env_state=env_state, obs=obs, episodes=tracker, metrics=metrics,
                               key=key, env_steps=state.env_steps + e)
         if not learning:

@@ -130,8 +130,10 @@ def test_iteration_body_has_no_branches_and_rows_follow_the_iteration_index(trai
     for learning in (False, True):
         text = str(jax.make_jaxpr(lambda s: trainer.iteration(s, hp, jnp.int32(0), learning))(state))
         assert "while[" not in text, learning
-        # Only the fusion boundary around the updates, whose identity side never runs.
-        assert text.count("cond[") == (1 if learning else 0), learning
+        # Only the fusion boundary around the updates, whose identity side never runs, and on
+        # fixed-length episodes the scheduled reset, which carries no replay (as the copy test checks).
+        assert trainer.env.fixed_length
+        assert text.count("cond[") == (2 if learning else 1), learning
     rows = state.replay.rows
     n = trainer.learning_starts() + rows  # past a wrap-around
     n -= n % trainer.block_length
@@ -186,6 +188,31 @@ def test_training_episodes_start_from_fresh_states(trainer):
     assert len(starts) == 12  # 60 iterations x 2 environments / T = 10
     flat = starts.reshape(len(starts), -1)
     assert len({tuple(np.round(r, 5)) for r in flat}) == len(starts)
+
+
+class _MayTerminate:
+    """The same environment, declared able to end an episode at any step."""
+    fixed_length = False
+
+    def __init__(self, env):
+        self._env = env
+
+    def __getattr__(self, name):
+        return getattr(self._env, name)
+
+
+def test_scheduled_reset_equals_the_reset_on_every_step(trainer):
+    """On fixed-length episodes the reset and the final-state V run only at episode ends (a cond
+    on the step); the run must equal, bitwise, the path that computes them on every step."""
+    import dataclasses
+    hp = trainer.hparams()
+    n = trainer.learning_starts() + 3 * trainer.block_length  # several episodes, with updates
+    scheduled, _ = train.make_advance(trainer, n)(train.init_states(trainer, [0]), hp, jnp.int32(0))
+    every = dataclasses.replace(trainer, env=_MayTerminate(trainer.env))
+    everywhere, _ = train.make_advance(every, n)(train.init_states(every, [0]), hp, jnp.int32(0))
+    assert int(scheduled.replay.final_cursor.sum()) > 0  # truncated episodes were stored
+    jax.tree_util.tree_map_with_path(lambda path, a, b: np.testing.assert_array_equal(
+        np.asarray(a), np.asarray(b), err_msg=jax.tree_util.keystr(path)), scheduled, everywhere)
 
 
 def test_vmapped_seeds_equal_single_seed_runs(trainer):
