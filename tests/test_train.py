@@ -1,5 +1,6 @@
 """V-RACER/ReF-ER formulas, the training loop, seeds, resume, NaN handling and the CLIs."""
 
+import dataclasses
 import json
 import os
 import re
@@ -204,7 +205,6 @@ class _MayTerminate:
 def test_scheduled_reset_equals_the_reset_on_every_step(trainer):
     """On fixed-length episodes the reset and the final-state V run only at episode ends (a cond
     on the step); the run must equal, bitwise, the path that computes them on every step."""
-    import dataclasses
     hp = trainer.hparams()
     n = trainer.learning_starts() + 3 * trainer.block_length  # several episodes, with updates
     scheduled, _ = train.make_advance(trainer, n)(train.init_states(trainer, [0]), hp, jnp.int32(0))
