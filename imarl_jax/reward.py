@@ -4,12 +4,14 @@
     r = model(obs, actions)                             # raw observations [..., D] -> rewards [...]
     R = model.returns(obs, actions)                     # episodes [K, T, N, ...] -> returns [K, N]
 
-    python -m imarl_jax.reward --run runs/NAME [--seed i] [--step S] --demos FILE.npz [--out rewards.npz]
+    python -m imarl_jax.reward --run runs/NAME [--seed i] [--step S] --demos FILE.npz [FILE.npz ...]
+                               [--out rewards.npz]
 
-The CLI reads any file in the demonstration format (`obs`, `actions`, optional `lengths`) and
-prints a JSON summary of the per-agent returns under the learned reward; `--out` also saves the
-per-step rewards [K, T, N]. It works on the light export, so a run trained on a GPU can be
-evaluated on a CPU.
+The CLI reads any files in the demonstration format (`obs`, `actions`, optional `lengths`) and
+prints one JSON line per file with the per-agent returns under the learned reward, so one call
+ranks several behaviours (demonstrations, a policy's recorded episodes, other models) under one
+reward; `--out` (one file only) also saves the per-step rewards [K, T, N]. It works on the light
+export, so a run trained on a GPU can be evaluated on a CPU.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ from typing import Sequence
 import numpy as np
 
 from imarl_jax import checkpoint, gcl
-from imarl_jax.config import cli_main
+from imarl_jax.config import ConfigError, cli_main
 
 
 def load(run_dir: str, seed: int = 0, step: int | None = None) -> gcl.LearnedReward:
@@ -34,25 +36,27 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--run", required=True)
     parser.add_argument("--seed", type=int, default=None, help="seed index (default: every seed of the run)")
     parser.add_argument("--step", type=int, default=None, help="checkpoint step (default: the latest export)")
-    parser.add_argument("--demos", required=True, help="episodes in the demonstration file format")
+    parser.add_argument("--demos", required=True, nargs="+", help="episodes in the demonstration file format")
     parser.add_argument("--out", default=None, help="save per-step rewards [seeds, K, T, N] to this .npz")
     args = parser.parse_args(argv)
+    if args.out and len(args.demos) > 1:
+        raise ConfigError(f"--out: saves the rewards of one --demos file; got {len(args.demos)} files")
     from imarl_jax import demos as demos_lib
-    data = demos_lib.load(args.demos)
+    episodes = [demos_lib.load(path) for path in args.demos]   # every file checked before any model loads
     seeds = checkpoint.load_export(args.run, args.step)["meta"]["seeds"]
     indices = range(len(seeds)) if args.seed is None else [args.seed]
-    per_agent, per_step = [], []
-    for i in indices:
-        model = load(args.run, i, args.step)
-        per_step.append(np.asarray(model(data.obs, data.actions)))
-        per_agent.append(np.asarray(model.returns(data.obs, data.actions, data.lengths)))
-    if args.out:
-        np.savez(args.out, rewards=np.stack(per_step), returns=np.stack(per_agent))
-    print(json.dumps({"run": args.run, "demos": args.demos, "episodes": int(data.obs.shape[0]),
-                      "seeds": [seeds[i] for i in indices],
-                      "return_per_agent": [float(r.mean()) for r in per_agent],
-                      "return_per_agent_std": [float(r.std()) for r in per_agent],
-                      **({"out": args.out} if args.out else {})}))
+    models = [load(args.run, i, args.step) for i in indices]
+    for path, data in zip(args.demos, episodes):
+        per_step = [np.asarray(model(data.obs, data.actions)) for model in models]
+        per_agent = [np.asarray(model.returns(data.obs, data.actions, data.lengths)) for model in models]
+        if args.out:
+            np.savez(args.out, rewards=np.stack(per_step), returns=np.stack(per_agent))
+        print(json.dumps({"run": args.run, "demos": path, "episodes": int(data.obs.shape[0]),
+                          "seeds": [seeds[i] for i in indices],
+                          **({"step": args.step} if args.step is not None else {}),
+                          "return_per_agent": [float(r.mean()) for r in per_agent],
+                          "return_per_agent_std": [float(r.std()) for r in per_agent],
+                          **({"out": args.out} if args.out else {})}))
 
 
 main = cli_main(main)

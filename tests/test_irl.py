@@ -96,11 +96,25 @@ def test_learned_reward_ranks_demonstrations_above_random_trajectories(irl_run):
         assert demo_return > random_return, (seed, demo_return, random_return)
 
 
-def test_reward_cli_reports_returns(irl_run, capsys):
+def test_reward_cli_reports_returns(irl_run, capsys, tmp_path):
     config, run_dir, _ = irl_run
     reward_lib.main(["--run", run_dir, "--demos", config.gcl.demos])
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert out["episodes"] == 6 and len(out["return_per_agent"]) == 2
+    # Several files: one line each, in order, under the same reward (here the first 3 episodes).
+    data = np.load(config.gcl.demos)
+    half = str(tmp_path / "half.npz")
+    np.savez(half, **{k: data[k] if data[k].ndim == 0 else data[k][:3] for k in data.files})
+    reward_lib.main(["--run", run_dir, "--seed", "1", "--demos", config.gcl.demos, half])
+    lines = [json.loads(line) for line in capsys.readouterr().out.strip().splitlines()[-2:]]
+    assert [line["demos"] for line in lines] == [config.gcl.demos, half]
+    assert lines[0]["return_per_agent"] == out["return_per_agent"][1:]
+    model = reward_lib.load(run_dir, seed=1)
+    expected = np.asarray(model.returns(data["obs"][:3], data["actions"][:3])).mean()
+    np.testing.assert_allclose(lines[1]["return_per_agent"][0], expected, rtol=1e-5)
+    with pytest.raises(SystemExit) as exit_info:   # --out takes one file
+        reward_lib.main(["--run", run_dir, "--demos", config.gcl.demos, half, "--out", str(tmp_path / "r.npz")])
+    assert exit_info.value.code == 2 and "--out" in capsys.readouterr().err
 
 
 def test_frozen_reward_transfer_trains_on_the_learned_reward(irl_run, tmp_path):
