@@ -266,9 +266,9 @@ class Trainer:
             # Every episode ends at the same iteration (all start at init, at step 0, and none
             # terminates; `step` is the state's true iteration index, as the replay row above
             # assumes too), so whether any ends is a function of the unbatched step: a real
-            # branch under the seed vmap, which skips the reset (a fifth of the iteration's operations on the swarm)
-            # and the final-state V on the other episode_length - 1 steps. Bitwise the same: a
-            # final value is only kept in replay on truncated steps.
+            # branch under the seed vmap, which skips the reset (a fifth of the iteration's
+            # operations on the swarm) and the final-state V on the other episode_length - 1
+            # steps. Bitwise the same: a final value is only kept in replay on truncated steps.
             final_value, env_state, obs = jax.lax.cond(
                 (step + 1) % env.episode_length == 0, episode_ends,
                 lambda s: (jnp.zeros(value.shape, value.dtype), s, next_obs), env_state)
