@@ -92,6 +92,8 @@ class NetworkConfig:
     policy_encoder: str = spec("mlp", choices=("mlp", "neighbours"),
                                doc="mlp: SPEC 3's network on the whole observation; neighbours: a shared "
                                    "per-neighbour MLP averaged over the neighbours first (swarm only)")
+    reward_encoder: str = spec("mlp", choices=("mlp", "neighbours"),
+                               doc="the same choice for GCL's reward network (swarm only)")
     encoder_width: int = spec(64, low=1)
     encoder_depth: int = spec(2, low=1)
 
@@ -143,9 +145,10 @@ class Config:
     reward: RewardConfig = dataclasses.field(default_factory=RewardConfig)
 
     def validate(self, prefix: str) -> None:
-        if self.networks.policy_encoder == "neighbours" and not getattr(self.env.make(), "neighbour_features", 0):
-            raise ConfigError(f"networks.policy_encoder: neighbours needs an observation of neighbours "
-                              f"(env swarm), not env {self.env.name}")
+        for key in ("policy_encoder", "reward_encoder"):
+            if getattr(self.networks, key) == "neighbours" and not getattr(self.env.make(), "neighbour_features", 0):
+                raise ConfigError(f"networks.{key}: neighbours needs an observation of neighbours "
+                                  f"(env swarm), not env {self.env.name}")
         if self.vracer.mean_penalty and self.vracer.distribution == "squashed_normal":
             raise ConfigError("vracer.mean_penalty: only for a mean in action units (clipped_normal or normal); "
                               "the squashed normal's mean lives before the tanh")

@@ -539,7 +539,11 @@ def make_train(config: Config, load_data: bool = True) -> Trainer:
 
 def make_reward_network(config: Config) -> networks.Reward:
     n = config.networks
-    return networks.Reward(widths=(n.reward_width,) * n.reward_depth, output_scale=n.output_scale)
+    env = config.env.make() if n.reward_encoder == "neighbours" else None  # validated: the env has neighbours
+    return networks.Reward(widths=(n.reward_width,) * n.reward_depth, output_scale=n.output_scale,
+                           neighbour_features=env.neighbour_features if env else 0,
+                           encoded_dim=env.obs_dim if env else 0,
+                           encoder_widths=(n.encoder_width,) * n.encoder_depth)
 
 
 def load_demo_data(config: Config, env) -> gcl.DemoData:

@@ -36,12 +36,13 @@ def test_bad_values_name_the_key(override, message):
     assert "\n" not in str(err.value)
 
 
-def test_the_neighbour_encoder_needs_an_observation_of_neighbours():
-    c = cfg.from_dict({"networks": {"policy_encoder": "neighbours"}})
-    assert c.networks.policy_encoder == "neighbours"
-    with pytest.raises(ConfigError, match="networks.policy_encoder: neighbours needs an observation of neighbours "
+@pytest.mark.parametrize("key", ["policy_encoder", "reward_encoder"])
+def test_the_neighbour_encoder_needs_an_observation_of_neighbours(key):
+    c = cfg.from_dict({"networks": {key: "neighbours"}})
+    assert getattr(c.networks, key) == "neighbours"
+    with pytest.raises(ConfigError, match=f"networks.{key}: neighbours needs an observation of neighbours "
                                           r"\(env swarm\), not env swimmer"):
-        cfg.from_dict({"env": {"name": "swimmer"}, "networks": {"policy_encoder": "neighbours"}})
+        cfg.from_dict({"env": {"name": "swimmer"}, "networks": {key: "neighbours"}})
 
 
 def test_the_mean_penalty_needs_a_mean_in_action_units():

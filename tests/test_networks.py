@@ -43,6 +43,30 @@ def test_the_policy_config_switch_builds_the_encoder_into_the_policy():
     assert plain.network.neighbour_features == 0  # SPEC 3's network by default
 
 
+def test_the_reward_encoder_switch_is_symmetric_in_the_neighbours_and_keeps_the_action():
+    config = cfg.from_dict({"env": {"name": "swarm", "num_fish": 6, "num_neighbours": 3},
+                            "gcl": {"reward_input": "state_action"},
+                            "networks": {"reward_encoder": "neighbours", "encoder_width": 16, "encoder_depth": 1}})
+    network = train.make_reward_network(config)
+    env = config.env.make()
+    assert network.neighbour_features == 5 and network.encoded_dim == env.obs_dim == 15
+    obs = jax.random.normal(jax.random.PRNGKey(0), (4, env.obs_dim))
+    action = jax.random.normal(jax.random.PRNGKey(1), (4, env.act_dim))
+    x = jnp.concatenate([obs, action], axis=-1)
+    params = network.init(jax.random.PRNGKey(2), x)
+    assert params["params"]["NeighbourEncoder_0"]["MLP_0"]["Dense_0"]["kernel"].shape == (5, 16)
+    assert params["params"]["MLP_0"]["Dense_0"]["kernel"].shape == (16 + env.act_dim, 64)
+    # Large output weights, so the test sees more than the ~0 initial reward.
+    params = jax.tree_util.tree_map(lambda p: 300.0 * p if p.ndim == 2 and p.shape[-1] == 1 else p, params)
+    r = network.apply(params, x)
+    assert r.shape == (4,) and float(jnp.std(r)) > 1e-3 and bool(jnp.all(jnp.abs(r) < 0.5))
+    shuffled = jnp.concatenate([obs.reshape(4, 5, 3)[:, :, jnp.array([2, 0, 1])].reshape(4, 15), action], -1)
+    np.testing.assert_allclose(network.apply(params, shuffled), r, rtol=1e-5, atol=1e-6)
+    other_action = jnp.concatenate([obs, action + 1.0], axis=-1)
+    assert float(jnp.max(jnp.abs(network.apply(params, other_action) - r))) > 1e-4
+    assert train.make_reward_network(cfg.from_dict({})).neighbour_features == 0  # SPEC 5's MLP by default
+
+
 @pytest.mark.parametrize("kind", ["clipped_normal", "squashed_normal"])
 def test_the_initial_policy_explores_sigma0_half_widths_in_any_box(kind):
     """SPEC 3: the initial std is sigma0 (swarm: 2 degrees, half the bound). The squashed normal's
