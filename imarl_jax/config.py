@@ -106,6 +106,9 @@ class GclConfig:
     demo_episodes: int = spec(50, low=1, doc="episodes to generate when the demo file is missing")
     demo_min_rotation: float = spec(0.8, low=0.0, high=1.0, doc="acceptance threshold of generated demos")
     demo_seed: int = spec(0, low=0)
+    negatives: str | None = spec(None, doc="optional file of episodes of a behaviour that is not the demonstrated "
+                                 "one (not in SPEC 5): extra samples of the partition function")
+    negative_batch: int = spec(16, low=1, doc="M3 negative trajectories per reward update (with gcl.negatives)")
     reward_input: str = spec("state", choices=("state", "state_action"), doc="reference: the state")
     reward_every: int = spec(10_000, low=1, doc="environment steps between reward updates (reference: 5000)")
     demo_batch: int = spec(16, low=1, doc="M1 demonstration trajectories per reward update")

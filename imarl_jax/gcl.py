@@ -5,20 +5,26 @@ Objects, all pure pytrees that live in the training state:
   by least squares on the (rescaled) demonstrations; its density is the policy's clipped normal.
 - `BackgroundSet`: a FIFO ring of episodes (each N per-agent trajectories of T steps) with the
   policy snapshot that generated it. The set of 512 trajectories is `512 // N` episode slots.
-- `log_q` cache [1 + S, J]: log q_k(tau_j) = sum_t log pi_k(a_t | s_t) for every distribution k
-  (row 0 the controller, row 1 + s the snapshot of slot s) and every trajectory j (the K*N
-  demonstration trajectories first, then slot s agent n at column K*N + s*N + n). An insert
+- `log_q` cache [C + S, J]: log q_k(tau_j) = sum_t log pi_k(a_t | s_t) for every distribution k
+  (row 0 the controller, row C + s the snapshot of slot s) and every trajectory j (the K*N
+  fixed trajectories first, then slot s agent n at column K*N + s*N + n). An insert
   recomputes one row and one block of N columns: O(pool), not O(pool^2).
+- Optional negatives (not in SPEC 5): episodes of behaviours known not to be the demonstrated one
+  (a school when a mill was demonstrated). They are fixed trajectories after the demonstrations,
+  with a controller of their own (row 1, C = 2), and M3 of them join every minibatch as samples
+  of the partition function only. Z = integral of exp R(tau) may be estimated from samples of any
+  proposal; these put samples where a reward that confuses the two behaviours is wrongly high.
 
-One reward update samples M1 demonstration and M2 background trajectories and ascends
-    L = mean_demo R(tau_i) - log( 1/(M1+M2) sum_j w_j exp(R(tau_j)) ),  R(tau) = sum_{t<T} r(s_t, a_t)
+One reward update samples M1 demonstration and M2 background trajectories (and M3 negatives) and
+ascends
+    L = mean_demo R(tau_i) - log( 1/M sum_j w_j exp(R(tau_j)) ),  R(tau) = sum_{t<T} r(s_t, a_t)
 with inverse-linear pooling weights log w_j = -logsumexp_k(log alpha_k + log q_k(tau_j)), all in
 log space (R reaches +-500 and log q reaches -1e4: an exp before the logsumexp would overflow).
 """
 
 from __future__ import annotations
 
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -51,14 +57,27 @@ class HParams:
 
 @struct.dataclass
 class DemoData:
-    """Demonstrations as given (raw observations; rescaled on the fly with the run's scaler)."""
+    """Demonstrations as given (raw observations; rescaled on the fly with the run's scaler),
+    then the `negatives` episodes of counter-examples, if any."""
     obs: jax.Array      # [K, T, N, D]
     action: jax.Array   # [K, T, N, A]
     length: jax.Array   # [K] int32: valid steps of each episode
+    negatives: int = struct.field(pytree_node=False, default=0)
 
     @property
     def num_trajectories(self) -> int:
+        """Every fixed trajectory (the cache's first columns), negatives included."""
         return self.obs.shape[0] * self.obs.shape[2]
+
+    @property
+    def num_demo_trajectories(self) -> int:
+        return (self.obs.shape[0] - self.negatives) * self.obs.shape[2]
+
+    def split(self) -> tuple["DemoData", "DemoData | None"]:
+        """(the demonstrations, the negatives or None)."""
+        k = self.obs.shape[0] - self.negatives
+        part = lambda sl: DemoData(obs=self.obs[sl], action=self.action[sl], length=self.length[sl])  # noqa: E731
+        return part(slice(0, k)), (part(slice(k, None)) if self.negatives else None)
 
 
 @struct.dataclass
@@ -116,13 +135,20 @@ class GCLState:
     opt_state: Any
     controller: Controller
     background: BackgroundSet
-    log_q: jax.Array       # [1 + S, K*N + S*N]
+    log_q: jax.Array       # [C + S, K*N + S*N]
     num_updates: jax.Array
+    negative_controller: Controller | None = None   # fitted on the negatives, if any (C = 2)
+
+    @property
+    def controllers(self) -> tuple[Controller, ...]:
+        """The fixed distributions, in cache-row order."""
+        return (self.controller,) if self.negative_controller is None else (self.controller, self.negative_controller)
 
 
 @struct.dataclass
 class Batch:
-    """The M1 + M2 trajectories of one reward update, demonstrations first."""
+    """The M1 + M3 + M2 trajectories of one reward update: demonstrations, negatives (M3 = 0
+    without), background."""
     obs: jax.Array      # [M, T, D]
     action: jax.Array   # [M, T, A]
     mask: jax.Array     # [M, T] bool: step within the trajectory's length
@@ -216,14 +242,16 @@ def init_background(slots: int, steps: int, agents: int, obs_dim: int, act_dim: 
 
 
 def insert(state: GCLState, obs: jax.Array, action: jax.Array, length: jax.Array, snapshot, step: jax.Array,
-           log_prob_fn: Callable, controller_fn: Callable, demos: DemoData, rescale: Callable,
+           log_prob_fn: Callable, controller_fns: Sequence[Callable], demos: DemoData, rescale: Callable,
            valid: jax.Array | bool = True) -> GCLState:
     """Put one episode (obs [T, N, D] rescaled) and its policy snapshot into the oldest slot, then
     recompute that slot's cache row (the snapshot on every trajectory) and its N columns (every
-    distribution on the new trajectories). With `valid` false nothing changes; the choice is made
+    distribution on the new trajectories). `controller_fns`: the per-step log-densities of the
+    fixed distributions (`state.controllers`). With `valid` false nothing changes; the choice is made
     per slot, row and column, not by selecting between two whole states (a copy of the set)."""
     bg = state.background
     slot = bg.cursor
+    row_index = len(controller_fns) + slot
     n = obs.shape[1]
     valid = jnp.asarray(valid)
     put = lambda array, value: array.at[slot].set(jnp.where(valid, value, array[slot]))  # noqa: E731
@@ -242,27 +270,27 @@ def insert(state: GCLState, obs: jax.Array, action: jax.Array, length: jax.Array
         return rows.at[i].set(episode_log_q(snapshot_fn, bg.obs[i], bg.action[i], bg.length[i]))
     row_background = jax.lax.fori_loop(0, bg.slots, slot_row, jnp.zeros((bg.slots, n), row_demo.dtype))
     row = jnp.concatenate([row_demo, row_background.reshape(-1)])
-    # Columns: the controller and every snapshot (the new one included) on the new trajectories.
-    column_controller = episode_log_q(controller_fn, obs, action, length)
+    # Columns: the controllers and every snapshot (the new one included) on the new trajectories.
+    column_controllers = jnp.stack([episode_log_q(fn, obs, action, length) for fn in controller_fns])
     column_snapshots = jax.lax.map(lambda p: episode_log_q(lambda o, a: log_prob_fn(p, o, a), obs, action, length),
                                    bg.snapshots)
-    columns = jnp.concatenate([column_controller[None], column_snapshots], axis=0)   # [1 + S, N]
-    log_q = state.log_q.at[1 + slot].set(jnp.where(valid, row, state.log_q[1 + slot]))
+    columns = jnp.concatenate([column_controllers, column_snapshots], axis=0)   # [C + S, N]
+    log_q = state.log_q.at[row_index].set(jnp.where(valid, row, state.log_q[row_index]))
     start = demos.num_trajectories + slot * n
     old_columns = jax.lax.dynamic_slice(log_q, (0, start), columns.shape)
     log_q = jax.lax.dynamic_update_slice(log_q, jnp.where(valid, columns, old_columns), (0, start))
     return state.replace(background=bg, log_q=log_q)
 
 
-def full_log_q(log_prob_fn: Callable, controller_fn: Callable, background: BackgroundSet, demos: DemoData,
-               rescale: Callable) -> jax.Array:
+def full_log_q(log_prob_fn: Callable, controller_fns: Sequence[Callable], background: BackgroundSet,
+               demos: DemoData, rescale: Callable) -> jax.Array:
     """The whole cache from scratch: O(pool^2), for tests and for checking the incremental one."""
     def row(step_fn):
         demo = demo_columns(step_fn, demos, rescale)
         bg = jax.lax.map(lambda ep: episode_log_q(step_fn, *ep), (background.obs, background.action,
                                                                   background.length))
         return jnp.concatenate([demo, bg.reshape(-1)])
-    rows = [row(controller_fn)]
+    rows = [row(fn) for fn in controller_fns]
     rows += [row(lambda o, a, s=s: log_prob_fn(jax.tree_util.tree_map(lambda p: p[s], background.snapshots), o, a))
              for s in range(background.slots)]
     return jnp.stack(rows)
@@ -271,33 +299,40 @@ def full_log_q(log_prob_fn: Callable, controller_fn: Callable, background: Backg
 # ----------------------------------------------------------------------------- importance weights
 
 
-def pool_log_alpha(filled: jax.Array, slots: int, demo_batch, background_batch) -> jax.Array:
-    """log alpha_k over the whole pool [1 + S]: the controller draws M1/(M1+M2) of a minibatch, each
-    of the `filled` snapshots (N trajectories each, sampled uniformly) (M2/(M1+M2)) / filled."""
+def pool_log_alpha(filled: jax.Array, slots: int, demo_batch, background_batch, negative_batch: int = 0
+                   ) -> jax.Array:
+    """log alpha_k over the whole pool [C + S], M = M1 + M3 + M2: the controller draws M1/M of a
+    minibatch, the negatives' controller (only with M3 > 0) M3/M, each of the `filled` snapshots
+    (N trajectories each, sampled uniformly) (M2/M) / filled."""
     m1, m2 = jnp.asarray(demo_batch, jnp.float32), jnp.asarray(background_batch, jnp.float32)
+    m = m1 + m2 + negative_batch
     occupied = jnp.arange(slots) < filled
-    snapshot = jnp.log(m2 / (m1 + m2)) - jnp.log(jnp.maximum(filled, 1).astype(jnp.float32))
-    return jnp.concatenate([jnp.log(m1 / (m1 + m2))[None], jnp.where(occupied, snapshot, -jnp.inf)])
+    snapshot = jnp.log(m2 / m) - jnp.log(jnp.maximum(filled, 1).astype(jnp.float32))
+    fixed = [jnp.log(m1 / m)] + ([jnp.log(negative_batch / m)] if negative_batch else [])
+    return jnp.concatenate([jnp.stack(fixed), jnp.where(occupied, snapshot, -jnp.inf)])
 
 
 def log_weights(log_q: jax.Array, batch: Batch, filled: jax.Array, demo_batch, background_batch,
-                pooling: str, temperature=1.0) -> jax.Array:
+                pooling: str, temperature=1.0, negative_batch: int = 0) -> jax.Array:
     """log w_j = -logsumexp_k(log alpha_k + log q_k(tau_j) / temperature) for the M sampled
-    trajectories; temperature 1 is the exact estimator of SPEC 5.
+    trajectories; temperature 1 is the exact estimator of SPEC 5. With `negative_batch` M3 > 0
+    row 1 of the cache is the negatives' controller.
 
     pooling "full": every distribution in the pool (SPEC 5). "minibatch": as the reference code,
-    only the controller (alpha M1/(M1+M2)) and the policies of the sampled background trajectories
-    (1/(M1+M2) each, duplicates counted)."""
-    sampled = log_q[:, batch.columns] / temperature                     # [1 + S, M]
+    only the controllers (alpha M1/M and M3/M) and the policies of the sampled background
+    trajectories (1/M each, duplicates counted)."""
+    sampled = log_q[:, batch.columns] / temperature                     # [C + S, M]
+    fixed = 2 if negative_batch else 1
     if pooling == "full":
-        log_alpha = pool_log_alpha(filled, log_q.shape[0] - 1, demo_batch, background_batch)
+        log_alpha = pool_log_alpha(filled, log_q.shape[0] - fixed, demo_batch, background_batch, negative_batch)
         return -jax.nn.logsumexp(log_alpha[:, None] + sampled, axis=0)
     if pooling == "minibatch":
         m1, m2 = jnp.asarray(demo_batch, jnp.float32), jnp.asarray(background_batch, jnp.float32)
-        rows = jnp.concatenate([jnp.zeros((1,), jnp.int32), 1 + batch.slots])
+        m = m1 + m2 + negative_batch
+        rows = jnp.concatenate([jnp.arange(fixed, dtype=jnp.int32), fixed + batch.slots])
         in_batch = jnp.arange(batch.slots.shape[0]) < background_batch   # masked draws pool nothing
-        log_alpha = jnp.concatenate([jnp.log(m1 / (m1 + m2))[None],
-                                     jnp.where(in_batch, -jnp.log(m1 + m2), -jnp.inf)])
+        fixed_alpha = [jnp.log(m1 / m)] + ([jnp.log(negative_batch / m)] if negative_batch else [])
+        log_alpha = jnp.concatenate([jnp.stack(fixed_alpha), jnp.where(in_batch, -jnp.log(m), -jnp.inf)])
         return -jax.nn.logsumexp(log_alpha[:, None] + sampled[rows], axis=0)
     raise ValueError(f"unknown pooling {pooling!r}")
 
@@ -311,12 +346,19 @@ def effective_sample_size(log_w: jax.Array) -> jax.Array:
 
 
 def sample_batch(key: jax.Array, demos: DemoData, background: BackgroundSet, demo_batch: int,
-                 background_batch: int, rescale: Callable, demo_count=None, background_count=None) -> Batch:
-    """Draw the static maxima `demo_batch` + `background_batch`; `*_count` (traced, default the
-    maxima) say how many of each are in the minibatch."""
+                 background_batch: int, rescale: Callable, demo_count=None, background_count=None,
+                 negative_batch: int = 0) -> Batch:
+    """Draw the static maxima `demo_batch` + `background_batch` (and `negative_batch` negatives,
+    all in the minibatch); `*_count` (traced, default the maxima) say how many of the first two
+    are in the minibatch."""
     k_demo, k_slot, k_agent = jax.random.split(key, 3)
     n = demos.obs.shape[2]
-    demo_cols = _draws(k_demo, demo_batch, demos.num_trajectories)
+    demo_cols = _draws(k_demo, demo_batch, demos.num_demo_trajectories)
+    if negative_batch:
+        # A key of its own, so that the other draws are those of a run without negatives.
+        negative_cols = demos.num_demo_trajectories + _draws(jax.random.fold_in(key, 3), negative_batch,
+                                                             demos.num_trajectories - demos.num_demo_trajectories)
+        demo_cols = jnp.concatenate([demo_cols, negative_cols])
     episode, agent = demo_cols // n, demo_cols % n
     slots = _draws(k_slot, background_batch, jnp.maximum(background.filled, 1))
     bg_agent = _draws(k_agent, background_batch, n)
@@ -328,7 +370,8 @@ def sample_batch(key: jax.Array, demos: DemoData, background: BackgroundSet, dem
     columns = jnp.concatenate([demo_cols, demos.num_trajectories + slots * n + bg_agent])
     demo_count = demo_batch if demo_count is None else demo_count
     background_count = background_batch if background_count is None else background_count
-    valid = jnp.concatenate([jnp.arange(demo_batch) < demo_count, jnp.arange(background_batch) < background_count])
+    valid = jnp.concatenate([jnp.arange(demo_batch) < demo_count, jnp.ones((negative_batch,), bool),
+                             jnp.arange(background_batch) < background_count])
     return Batch(obs=obs, action=action, mask=steps[None, :] < length[:, None], columns=columns, slots=slots,
                  valid=valid)
 
@@ -364,12 +407,14 @@ def _masked_mean(x, valid):
 
 
 def update(state: GCLState, key: jax.Array, hp: HParams, reward_fn: Callable, optimizer: optax.GradientTransformation,
-           demos: DemoData, rescale: Callable, demo_batch: int, background_batch: int, pooling: str):
-    """One Adam ascent step on L; returns (state, stats)."""
+           demos: DemoData, rescale: Callable, demo_batch: int, background_batch: int, pooling: str,
+           negative_batch: int = 0):
+    """One Adam ascent step on L; returns (state, stats). `negative_batch` M3 needs negatives in
+    `demos` and the negatives' controller in `state`."""
     batch = sample_batch(key, demos, state.background, demo_batch, background_batch, rescale,
-                         hp.demo_batch, hp.background_batch)
+                         hp.demo_batch, hp.background_batch, negative_batch)
     log_w = log_weights(state.log_q, batch, state.background.filled, hp.demo_batch, hp.background_batch, pooling,
-                        hp.weight_temperature)
+                        hp.weight_temperature, negative_batch)
 
     def loss_fn(params):
         returns = trajectory_returns(reward_fn, params, batch)
@@ -386,7 +431,10 @@ def update(state: GCLState, key: jax.Array, hp: HParams, reward_fn: Callable, op
     stats = {"objective": -loss, "log_z": log_z, "ess": effective_sample_size(masked),
              "ess_z": effective_sample_size(masked + returns),
              "demo_return": _masked_mean(returns[:demo_batch], batch.valid[:demo_batch]),
-             "background_return": _masked_mean(returns[demo_batch:], batch.valid[demo_batch:])}
+             "background_return": _masked_mean(returns[demo_batch + negative_batch:],
+                                               batch.valid[demo_batch + negative_batch:])}
+    if negative_batch:
+        stats["negative_return"] = jnp.mean(returns[demo_batch:demo_batch + negative_batch])
     return state.replace(params=params, opt_state=opt_state, num_updates=state.num_updates + 1), stats
 
 

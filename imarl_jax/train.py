@@ -122,6 +122,15 @@ class Trainer:
         return self.config.gcl.enabled
 
     @property
+    def negative_batch(self) -> int:
+        """M3: negatives per reward update (0: none configured)."""
+        return self.config.gcl.negative_batch if self.config.gcl.negatives else 0
+
+    @property
+    def reward_stats(self) -> tuple[str, ...]:
+        return REWARD_STATS + (("negative_return",) if self.negative_batch else ())
+
+    @property
     def background_slots(self) -> int:
         return self.config.gcl.background_size // self.env.num_agents
 
@@ -157,18 +166,20 @@ class Trainer:
         env, demos = self.env, self.demos
         reward_params = self.reward_network.init(key, jnp.zeros((self._reward_input_dim(),), jnp.float32))
         slots = self.background_slots
-        columns = demos.obs.shape[0] * demos.obs.shape[2] + slots * env.num_agents
+        columns = demos.num_trajectories + slots * env.num_agents
         a = env.act_dim
+        blank = gcl.Controller(weights=jnp.zeros((env.obs_dim + 1, a)), std=jnp.ones((a,)))
+        fixed = 2 if demos.negatives else 1
         return gcl.GCLState(
-            params=reward_params, opt_state=self.reward_optimizer.init(reward_params),
-            controller=gcl.Controller(weights=jnp.zeros((env.obs_dim + 1, a)), std=jnp.ones((a,))),
+            params=reward_params, opt_state=self.reward_optimizer.init(reward_params), controller=blank,
+            negative_controller=blank if demos.negatives else None,
             background=gcl.init_background(slots, env.episode_length, env.num_agents, env.obs_dim, a, policy_params),
-            log_q=jnp.zeros((1 + slots, columns), jnp.float32), num_updates=jnp.int32(0))
+            log_q=jnp.zeros((fixed + slots, columns), jnp.float32), num_updates=jnp.int32(0))
 
     def _zero_metrics(self) -> MetricSums:
         z = jnp.float32(0)
         return MetricSums(episodes=z, returns=z, length=z, info={k: z for k in self.info_keys}, loss=z, updates=z,
-                          reward={k: z for k in REWARD_STATS}, reward_updates=z,
+                          reward={k: z for k in self.reward_stats}, reward_updates=z,
                           episode_log=jnp.full((EPISODE_LOG, 2 + len(self.info_keys)), jnp.nan, jnp.float32),
                           episode_log_count=jnp.int32(0))
 
@@ -369,23 +380,33 @@ class Trainer:
         """Background insert of found episode i (a no-op when there is none)."""
         t = self.env.episode_length
         obs, action = replay.episode_steps(state.replay, episodes.start[i], episodes.env[i], t)
+        controller_fns = tuple(self._controller_fn(c) for c in state.gcl.controllers)
         return state.replace(gcl=gcl.insert(state.gcl, obs, action, episodes.length[i], state.policy_params, step,
-                                            self._policy_log_prob, self._controller_fn(state.gcl.controller),
-                                            demos, self._rescale(state), valid=episodes.valid[i]))
+                                            self._policy_log_prob, controller_fns, demos, self._rescale(state),
+                                            valid=episodes.valid[i]))
 
     def _start_gcl(self, state: TrainState, hp: HParams, step, demos: gcl.DemoData) -> TrainState:
-        """Once replay is ready (scaler fitted): fit the controller on the rescaled demonstrations,
-        seed the background set with the newest episodes in replay, make replay rewards current."""
+        """Once replay is ready (scaler fitted): fit the controller on the rescaled demonstrations
+        (and one on the negatives), seed the background set with the newest episodes in replay,
+        make replay rewards current."""
         rescale = self._rescale(state)
-        t = demos.obs.shape[1]
-        mask = jnp.broadcast_to((jnp.arange(t)[None, :] < demos.length[:, None])[:, :, None], demos.obs.shape[:3])
-        d, a = demos.obs.shape[-1], demos.action.shape[-1]
-        k = demos.obs.shape[0]  # one chunk per demonstration episode, rescaled chunk by chunk
-        controller = gcl.fit_controller(demos.obs.reshape(k, -1, d), demos.action.reshape(k, -1, a),
-                                        mask.reshape(k, -1), transform=rescale)
-        demo_row = gcl.demo_columns(self._controller_fn(controller), demos, rescale)
-        g = state.gcl.replace(controller=controller, log_q=state.gcl.log_q.at[0, :demo_row.shape[0]].set(demo_row))
-        state = state.replace(gcl=g)
+
+        def fit(part: gcl.DemoData) -> gcl.Controller:
+            t = part.obs.shape[1]
+            mask = jnp.broadcast_to((jnp.arange(t)[None, :] < part.length[:, None])[:, :, None], part.obs.shape[:3])
+            d, a = part.obs.shape[-1], part.action.shape[-1]
+            k = part.obs.shape[0]  # one chunk per episode, rescaled chunk by chunk
+            return gcl.fit_controller(part.obs.reshape(k, -1, d), part.action.reshape(k, -1, a),
+                                      mask.reshape(k, -1), transform=rescale)
+
+        demonstrations, negatives = demos.split()
+        g = state.gcl.replace(controller=fit(demonstrations),
+                              negative_controller=None if negatives is None else fit(negatives))
+        log_q = g.log_q
+        for row, controller in enumerate(g.controllers):
+            columns = gcl.demo_columns(self._controller_fn(controller), demos, rescale)
+            log_q = log_q.at[row, :columns.shape[0]].set(columns)
+        state = state.replace(gcl=g.replace(log_q=log_q))
         slots = self.background_slots
         episodes = replay.finished_episodes(state.replay, slots)
         # Oldest of the found episodes first, so that the FIFO later evicts the oldest.
@@ -416,9 +437,10 @@ class Trainer:
         fresh = newest.valid & (step - newest.age > state.gcl.background.last_insert_step)
         state = self._insert_episode(state, newest.replace(valid=fresh), 0, step, demos)
         g, stats = gcl.update(state.gcl, key, hp.gcl, self.reward_fn, self.reward_optimizer, demos,
-                              self._rescale(state), cfg.demo_batch, cfg.background_batch, cfg.pooling)
+                              self._rescale(state), cfg.demo_batch, cfg.background_batch, cfg.pooling,
+                              self.negative_batch)
         m = state.metrics
-        metrics = m.replace(reward={k: m.reward[k] + stats[k] for k in REWARD_STATS},
+        metrics = m.replace(reward={k: m.reward[k] + stats[k] for k in self.reward_stats},
                             reward_updates=m.reward_updates + 1)
         return self._refresh_rewards(state.replace(gcl=g, metrics=metrics), hp)
 
@@ -495,7 +517,7 @@ class Trainer:
         out["episode_log"] = m.episode_log
         if state.gcl is not None:
             per_update = lambda x: jnp.where(m.reward_updates > 0, x / jnp.maximum(m.reward_updates, 1), jnp.nan)  # noqa: E731
-            out.update({k: per_update(m.reward[k]) for k in REWARD_STATS})
+            out.update({k: per_update(m.reward[k]) for k in self.reward_stats})
             out["reward_updates"] = state.gcl.num_updates
             out["background_episodes"] = state.gcl.background.filled
         return out
@@ -549,13 +571,24 @@ def make_reward_network(config: Config) -> networks.Reward:
 def load_demo_data(config: Config, env) -> gcl.DemoData:
     """The configured demonstrations, checked against the environment (a bad file: one-line error)."""
     from imarl_jax import demos as demos_lib
-    path = config.gcl.demos
-    data = demos_lib.load(path, env_name=config.env.name, obs_dim=env.obs_dim, act_dim=env.act_dim,
-                          num_agents=env.num_agents)
-    if data.obs.shape[1] != env.episode_length:
-        raise demos_lib.DemoFileError(f"{path}: episodes have {data.obs.shape[1]} steps, the environment "
-                                      f"{env.episode_length} (env.episode_length)")
-    return gcl.DemoData(obs=data.obs, action=data.actions, length=data.lengths)
+
+    def read(path):
+        if path == config.gcl.negatives and not os.path.exists(path):
+            raise demos_lib.DemoFileError(f"gcl.negatives: {path} not found")
+        data = demos_lib.load(path, env_name=config.env.name, obs_dim=env.obs_dim, act_dim=env.act_dim,
+                              num_agents=env.num_agents)
+        if data.obs.shape[1] != env.episode_length:
+            raise demos_lib.DemoFileError(f"{path}: episodes have {data.obs.shape[1]} steps, the environment "
+                                          f"{env.episode_length} (env.episode_length)")
+        return data
+
+    data = read(config.gcl.demos)
+    if config.gcl.negatives is None:
+        return gcl.DemoData(obs=data.obs, action=data.actions, length=data.lengths)
+    negatives = read(config.gcl.negatives)
+    join = lambda a, b: np.concatenate([a, b]).astype(a.dtype)  # noqa: E731
+    return gcl.DemoData(obs=join(data.obs, negatives.obs), action=join(data.actions, negatives.actions),
+                        length=join(data.lengths, negatives.lengths), negatives=negatives.obs.shape[0])
 
 
 # ----------------------------------------------------------------------------- the run loop

@@ -55,7 +55,8 @@ def _fill(state, net, demos, inserts, key, lengths=None):
         obs = jax.random.normal(k_o, (T, N, D))
         action = jnp.clip(0.8 * jax.random.normal(k_a, (T, N, A)), LOW, HIGH)
         length = jnp.int32(T if lengths is None else lengths[i])
-        state = gcl.insert(state, obs, action, length, params, jnp.int32(i), log_prob, controller_fn, demos, rescale)
+        state = gcl.insert(state, obs, action, length, params, jnp.int32(i), log_prob, (controller_fn,), demos,
+                           rescale)
     return state, log_prob, controller_fn
 
 
@@ -119,13 +120,13 @@ def test_cache_after_many_fifo_inserts_equals_recomputation():
     state, log_prob, controller_fn = _fill(state, net, demos, inserts=8, key=jax.random.PRNGKey(1),
                                            lengths=[5, 3, 5, 1, 4, 5, 2, 5])
     assert int(state.background.filled) == 3 and int(state.background.cursor) == 8 % 3
-    full = gcl.full_log_q(log_prob, controller_fn, state.background, demos, lambda x: x)
+    full = gcl.full_log_q(log_prob, (controller_fn,), state.background, demos, lambda x: x)
     np.testing.assert_allclose(state.log_q, full, rtol=1e-5, atol=1e-4)
     # An insert marked invalid (no finished episode was found) changes nothing at all; the
     # training used to select between two whole states instead, copying the background set.
     k_p, k_o = jax.random.split(jax.random.PRNGKey(9))
     same = gcl.insert(state, jax.random.normal(k_o, (T, N, D)), jnp.zeros((T, N, A)), jnp.int32(T),
-                      net.init(k_p, jnp.zeros((D,))), jnp.int32(99), log_prob, controller_fn, demos,
+                      net.init(k_p, jnp.zeros((D,))), jnp.int32(99), log_prob, (controller_fn,), demos,
                       lambda x: x, valid=jnp.bool_(False))
     for a, b in zip(jax.tree_util.tree_leaves(same), jax.tree_util.tree_leaves(state)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
@@ -324,3 +325,108 @@ def test_weight_decay_shrinks_the_reward_weights_decoupled_from_adam():
     for p0, p1, p2 in zip(*(jax.tree_util.tree_leaves(t) for t in (params, plain, decayed))):
         np.testing.assert_allclose(p2, p1 - 0.01 * 0.5 * p0, rtol=1e-6, atol=1e-7)
     assert any(float(jnp.max(jnp.abs(p))) > 0 for p in jax.tree_util.tree_leaves(params))
+
+
+# ----------------------------------------------------------------------------- negatives
+
+
+def _with_negatives(key, slots, inserts):
+    """Demonstrations, then 2 episodes of negatives (shifted actions), with their own controller;
+    the cache filled by `inserts` background episodes."""
+    net = _network()
+    k_d, k_n, k_p = jax.random.split(key, 3)
+    pos, neg = _demos(k_d, k=2), _demos(k_n, k=2)
+    neg = neg.replace(action=jnp.clip(neg.action + 0.4, LOW, HIGH), length=jnp.asarray([T, 3], jnp.int32))
+    demos = gcl.DemoData(obs=jnp.concatenate([pos.obs, neg.obs]), action=jnp.concatenate([pos.action, neg.action]),
+                         length=jnp.concatenate([pos.length, neg.length]), negatives=2)
+    params = net.init(k_p, jnp.zeros((D,)))
+    state = _empty_state(net, params, demos, slots)
+    negative_controller = gcl.Controller(weights=jnp.asarray([[0.4], [-0.1], [0.2], [0.0]]), std=jnp.asarray([0.6]))
+    state = state.replace(negative_controller=negative_controller,
+                          log_q=jnp.zeros((2 + slots, state.log_q.shape[1])))
+    log_prob = _log_prob_fn(net)
+    fns = tuple(gcl.controller_log_prob(c, KIND, LOW, HIGH) for c in state.controllers)
+    rescale = lambda x: x  # noqa: E731
+    for row, fn in enumerate(fns):
+        state = state.replace(log_q=state.log_q.at[row, :demos.num_trajectories].set(gcl.demo_columns(fn, demos, rescale)))
+    key = jax.random.PRNGKey(11)
+    for i in range(inserts):
+        key, k_p, k_o, k_a = jax.random.split(key, 4)
+        obs = jax.random.normal(k_o, (T, N, D))
+        action = jnp.clip(0.8 * jax.random.normal(k_a, (T, N, A)), LOW, HIGH)
+        state = gcl.insert(state, obs, action, jnp.int32(T), net.init(k_p, jnp.zeros((D,))), jnp.int32(i),
+                           log_prob, fns, demos, rescale)
+    return net, demos, state, log_prob, fns
+
+
+def test_negatives_split_from_the_demonstrations_and_cache_stays_exact():
+    net, demos, state, log_prob, fns = _with_negatives(jax.random.PRNGKey(5), slots=3, inserts=5)
+    assert demos.num_trajectories == 4 * N and demos.num_demo_trajectories == 2 * N
+    pos, neg = demos.split()
+    assert pos.obs.shape[0] == 2 and neg.obs.shape[0] == 2 and int(neg.length[1]) == 3
+    assert gcl.DemoData(obs=pos.obs, action=pos.action, length=pos.length).split()[1] is None
+    assert state.log_q.shape == (2 + 3, 4 * N + 3 * N)
+    np.testing.assert_allclose(state.log_q, gcl.full_log_q(log_prob, fns, state.background, demos, lambda x: x),
+                               rtol=1e-5, atol=1e-4)
+
+
+@pytest.mark.parametrize("pooling", ["full", "minibatch"])
+def test_negatives_join_the_partition_function_with_their_controller_in_the_pool(pooling):
+    net, demos, state, _, _ = _with_negatives(jax.random.PRNGKey(6), slots=3, inserts=2)
+    m1, m2, m3 = 3, 2, 2
+    batch = gcl.sample_batch(jax.random.PRNGKey(4), demos, state.background, m1, m2, lambda x: x, negative_batch=m3)
+    columns = np.asarray(batch.columns)
+    assert np.all(columns[:m1] < demos.num_demo_trajectories)            # demonstrations only
+    assert np.all((columns[m1:m1 + m3] >= demos.num_demo_trajectories) & (columns[m1:m1 + m3] < demos.num_trajectories))
+    assert np.all(columns[m1 + m3:] >= demos.num_trajectories)          # background
+    for j in range(m1 + m3):   # each row is the trajectory its column names, mask from its length
+        episode, agent = divmod(int(columns[j]), N)
+        np.testing.assert_array_equal(batch.obs[j], demos.obs[episode, :, agent])
+        assert int(batch.mask[j].sum()) == int(demos.length[episode])
+    # The draws of the demonstrations and background are those of a run without negatives.
+    plain = gcl.sample_batch(jax.random.PRNGKey(4), demos.replace(negatives=2), state.background, m1, m2, lambda x: x)
+    np.testing.assert_array_equal(plain.columns, np.concatenate([columns[:m1], columns[m1 + m3:]]))
+
+    log_w = gcl.log_weights(state.log_q, batch, state.background.filled, m1, m2, pooling, negative_batch=m3)
+    snapshots = [jax.tree_util.tree_map(lambda p, s=s: p[s], state.background.snapshots) for s in range(2)]
+
+    def density(k, obs, action, length):  # float64 product over the valid steps
+        if k < 2:
+            c = state.controllers[k]
+            mean, std = np.asarray(c.mean(obs), np.float64)[:, 0], np.full(len(obs), float(c.std[0]))
+        else:
+            _, mean, std = net.apply(snapshots[k - 2], obs)
+            mean, std = np.asarray(mean, np.float64)[:, 0], np.asarray(std, np.float64)[:, 0]
+        return np.prod([_clipped_density(float(action[t, 0]), mean[t], std[t]) for t in range(length)])
+
+    m = m1 + m2 + m3
+    if pooling == "full":
+        pool = [(0, m1 / m), (1, m3 / m)] + [(k, m2 / m / 2) for k in (2, 3)]
+    else:
+        pool = [(0, m1 / m), (1, m3 / m)] + [(2 + int(s), 1 / m) for s in batch.slots]
+    for j in range(m):
+        obs, action = np.asarray(batch.obs[j]), np.asarray(batch.action[j])
+        mixture = sum(alpha * density(k, obs, action, int(batch.mask[j].sum())) for k, alpha in pool)
+        assert float(log_w[j]) == pytest.approx(-math.log(mixture), rel=1e-4, abs=1e-3)
+
+
+def test_a_reward_update_with_negatives_reports_their_return_apart():
+    net, demos, state, _, _ = _with_negatives(jax.random.PRNGKey(7), slots=3, inserts=3)
+    reward_net = networks.Reward(widths=(8,), output_scale=1.0)
+    params = reward_net.init(jax.random.PRNGKey(0), jnp.zeros((D,)))
+    optimizer = optax.scale_by_adam()
+    state = state.replace(params=params, opt_state=optimizer.init(params))
+    reward_fn = lambda p, o, a: reward_net.apply(p, o)  # noqa: E731
+    hp = gcl.HParams.from_config(type("G", (), dict(learning_rate=1e-3, weight_temperature=1.0, reward_every=1,
+                                                    demo_batch=3, background_batch=2, weight_decay=0.0)))
+    key = jax.random.PRNGKey(8)
+    new, out = gcl.update(state, key, hp, reward_fn, optimizer, demos, lambda x: x, 3, 2, "full", negative_batch=2)
+    batch = gcl.sample_batch(key, demos, state.background, 3, 2, lambda x: x, negative_batch=2)
+    returns = gcl.trajectory_returns(reward_fn, params, batch)
+    np.testing.assert_allclose(out["demo_return"], jnp.mean(returns[:3]), rtol=1e-5)
+    np.testing.assert_allclose(out["negative_return"], jnp.mean(returns[3:5]), rtol=1e-5)
+    np.testing.assert_allclose(out["background_return"], jnp.mean(returns[5:]), rtol=1e-5)
+    log_w = gcl.log_weights(state.log_q, batch, state.background.filled, 3, 2, "full", negative_batch=2)
+    expected, _ = gcl.objective(returns, log_w, 3)
+    np.testing.assert_allclose(out["objective"], expected, rtol=1e-5)
+    assert int(new.num_updates) == 1

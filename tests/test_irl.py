@@ -131,6 +131,35 @@ def test_frozen_reward_transfer_trains_on_the_learned_reward(irl_run, tmp_path):
     assert transfer.reward.from_run == run_dir
 
 
+def test_negatives_and_the_reward_encoder_train_end_to_end(irl_run, tmp_path):
+    """gcl.negatives (here the demonstrations again, standing in for another behaviour's episodes)
+    get a controller of their own, cache rows and a logged return; the reward sees neighbours
+    through the shared encoder."""
+    config, _, _ = irl_run
+    overrides = [*TINY_IRL, f"gcl.demos={config.gcl.demos}", f"gcl.negatives={config.gcl.demos}",
+                 "gcl.negative_batch=3", "networks.reward_encoder=neighbours", "train.total_steps=80",
+                 "train.checkpoint_every=80"]
+    negative_config = cfg.from_dict(cfg.apply_overrides({}, overrides))
+    runner.run(negative_config, str(tmp_path / "run"), num_seeds=1, progress=False, echo=lambda *a: None)
+    rows = [json.loads(line) for line in open(tmp_path / "run" / "metrics.jsonl")]
+    learned = [r for r in rows if r["reward_updates"]]
+    assert learned and all(np.isfinite(r["negative_return"]) for r in learned)
+    _, state, _ = checkpoint.restore(str(tmp_path / "run"))
+    s = jax.tree_util.tree_map(lambda x: x[0], state)
+    assert "NeighbourEncoder_0" in s.gcl.params["params"]
+    trainer = train.make_train(negative_config)
+    demos = trainer.demo_data()
+    k = demos.obs.shape[0] // 2
+    assert demos.negatives == k and s.gcl.log_q.shape[0] == 2 + trainer.background_slots
+    # The same episodes twice: both controllers are one fit, and their cache rows agree.
+    np.testing.assert_allclose(s.gcl.negative_controller.weights, s.gcl.controller.weights, rtol=1e-4, atol=1e-5)
+    row = gcl.demo_columns(trainer._controller_fn(s.gcl.negative_controller), demos, s.scaler.apply)
+    np.testing.assert_allclose(s.gcl.log_q[1, :demos.num_trajectories], row, rtol=1e-4, atol=1e-3)
+    missing = cfg.from_dict(cfg.apply_overrides({}, [*overrides[:-4], f"gcl.negatives={tmp_path / 'none.npz'}"]))
+    with pytest.raises(demos_lib.DemoFileError, match="gcl.negatives: .*none.npz not found"):
+        train.make_train(missing)
+
+
 def test_gcl_config_errors(tmp_path):
     with pytest.raises(cfg.ConfigError, match="gcl.pooling"):
         cfg.from_dict(cfg.apply_overrides({}, ["gcl.pooling=some"]))
