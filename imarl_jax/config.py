@@ -111,6 +111,8 @@ class GclConfig:
     negative_batch: int = spec(16, low=1, doc="M3 negative trajectories per reward update (with gcl.negatives)")
     reward_input: str = spec("state", choices=("state", "state_action"), doc="reference: the state")
     reward_every: int = spec(10_000, low=1, doc="environment steps between reward updates (reference: 5000)")
+    reward_steps: int = spec(1, low=1, doc="Adam steps per reward update, each on a fresh minibatch "
+                             "(SPEC 5: 1)")
     demo_batch: int = spec(16, low=1, doc="M1 demonstration trajectories per reward update")
     background_batch: int = spec(16, low=1, doc="M2 background trajectories per reward update")
     background_size: int = spec(512, low=1, doc="per-agent trajectories kept; held as size // N episodes")

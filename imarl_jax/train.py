@@ -436,9 +436,15 @@ class Trainer:
         newest = replay.finished_episodes(state.replay, 1)
         fresh = newest.valid & (step - newest.age > state.gcl.background.last_insert_step)
         state = self._insert_episode(state, newest.replace(valid=fresh), 0, step, demos)
-        g, stats = gcl.update(state.gcl, key, hp.gcl, self.reward_fn, self.reward_optimizer, demos,
-                              self._rescale(state), cfg.demo_batch, cfg.background_batch, cfg.pooling,
-                              self.negative_batch)
+        def one_step(g, k):
+            return gcl.update(g, k, hp.gcl, self.reward_fn, self.reward_optimizer, demos, self._rescale(state),
+                              cfg.demo_batch, cfg.background_batch, cfg.pooling, self.negative_batch)
+
+        if cfg.reward_steps == 1:   # SPEC 5: one Adam step (and the key of every earlier run)
+            g, stats = one_step(state.gcl, key)
+        else:   # each step on a fresh minibatch; O(minibatch) each, the replay refresh stays one
+            g, stats = jax.lax.scan(one_step, state.gcl, jax.random.split(key, cfg.reward_steps))
+            stats = {k: jnp.mean(v) for k, v in stats.items()}
         m = state.metrics
         metrics = m.replace(reward={k: m.reward[k] + stats[k] for k in self.reward_stats},
                             reward_updates=m.reward_updates + 1)

@@ -134,16 +134,17 @@ def test_frozen_reward_transfer_trains_on_the_learned_reward(irl_run, tmp_path):
 def test_negatives_and_the_reward_encoder_train_end_to_end(irl_run, tmp_path):
     """gcl.negatives (here the demonstrations again, standing in for another behaviour's episodes)
     get a controller of their own, cache rows and a logged return; the reward sees neighbours
-    through the shared encoder."""
+    through the shared encoder; three Adam steps per reward update."""
     config, _, _ = irl_run
     overrides = [*TINY_IRL, f"gcl.demos={config.gcl.demos}", f"gcl.negatives={config.gcl.demos}",
-                 "gcl.negative_batch=3", "networks.reward_encoder=neighbours", "train.total_steps=80",
-                 "train.checkpoint_every=80"]
+                 "gcl.negative_batch=3", "networks.reward_encoder=neighbours", "gcl.reward_steps=3",
+                 "train.total_steps=80", "train.checkpoint_every=80"]
     negative_config = cfg.from_dict(cfg.apply_overrides({}, overrides))
     runner.run(negative_config, str(tmp_path / "run"), num_seeds=1, progress=False, echo=lambda *a: None)
     rows = [json.loads(line) for line in open(tmp_path / "run" / "metrics.jsonl")]
     learned = [r for r in rows if r["reward_updates"]]
     assert learned and all(np.isfinite(r["negative_return"]) for r in learned)
+    assert rows[-1]["reward_updates"] == 3 * 20   # 3 Adam steps at each of the 20 reward updates
     _, state, _ = checkpoint.restore(str(tmp_path / "run"))
     s = jax.tree_util.tree_map(lambda x: x[0], state)
     assert "NeighbourEncoder_0" in s.gcl.params["params"]
