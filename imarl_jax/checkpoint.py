@@ -90,8 +90,38 @@ def restore(run_dir: str, step: int | None = None, trainer=None):
 
 def restore_tree(path: str, shapes):
     """A tree saved by `save` at `path`, given its shapes (zero-size leaves come back as zeros)."""
-    tree = ocp.StandardCheckpointer().restore(path, _abstract(shapes))
+    try:
+        tree = ocp.StandardCheckpointer().restore(path, _abstract(shapes))
+    except ValueError as error:
+        if "tree structures do not match" not in str(error):
+            raise
+        # A checkpoint written before an optional field (default None, so no leaves) joined the
+        # state, e.g. `GCLState.negative_controller`: restore it raw and place its leaves by path.
+        tree = _restore_by_path(path, shapes, error)
     return jax.tree_util.tree_map(lambda x, s: jax.numpy.zeros(s.shape, s.dtype) if s.size == 0 else x, tree, shapes)
+
+
+def _restore_by_path(path: str, shapes, error: Exception):
+    raw = ocp.StandardCheckpointer().restore(path)
+    device = jax.devices()[0]
+
+    def lookup(key_path, shape):
+        node = raw
+        for key in key_path:
+            name = getattr(key, "name", getattr(key, "key", getattr(key, "idx", None)))
+            if isinstance(node, dict):
+                node = node.get(name, node.get(str(name))) if name not in node else node[name]
+            elif isinstance(node, (list, tuple)) and isinstance(name, int) and name < len(node):
+                node = node[name]
+            else:
+                node = None
+            if node is None:
+                raise error
+        if tuple(np.shape(node)) != tuple(shape.shape if shape.size else (1,)):
+            raise error
+        return jax.device_put(np.asarray(node, shape.dtype), device)
+
+    return jax.tree_util.tree_map_with_path(lookup, shapes)
 
 
 # ----------------------------------------------------------------------------- light export

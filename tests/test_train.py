@@ -277,6 +277,38 @@ def test_resume_continues_exactly_and_evaluate(tmp_path, capsys):
     assert [(r["seed"], r["env_steps"]) for r in lines] == [(0, kept[0]), (1, kept[0])]
 
 
+def test_a_checkpoint_from_before_an_optional_state_field_restores(tmp_path):
+    """Adding a field that defaults to None (no leaves, e.g. `GCLState.negative_controller`)
+    must not orphan the checkpoints written before it: they restore, leaf by leaf, by path."""
+    from flax import struct
+
+    @struct.dataclass
+    class Inner:
+        w: jax.Array
+
+    @struct.dataclass
+    class Before:
+        inner: Inner
+        count: jax.Array
+
+    @struct.dataclass
+    class After:
+        inner: Inner
+        count: jax.Array
+        extra: Inner | None = None
+
+    old = Before(inner=Inner(w=jnp.arange(6.0).reshape(2, 3)), count=jnp.int32(7))
+    checkpoint.save(str(tmp_path), old, step=5)
+    back = checkpoint.restore_tree(str(tmp_path / "checkpoints" / "5"), jax.eval_shape(lambda: After(old.inner, old.count)))
+    assert isinstance(back, After) and back.extra is None
+    np.testing.assert_array_equal(back.inner.w, old.inner.w)
+    assert int(back.count) == 7 and back.count.dtype == jnp.int32
+    # A real mismatch (a leaf of another shape) still fails.
+    with pytest.raises(ValueError):
+        checkpoint.restore_tree(str(tmp_path / "checkpoints" / "5"),
+                                jax.eval_shape(lambda: After(Inner(w=jnp.zeros((3, 3))), old.count, Inner(jnp.zeros(2)))))
+
+
 def test_nan_stops_with_intact_checkpoint(tmp_path):
     # Updates (and the blow-up) start in the second chunk, after the first checkpoint.
     bad = tiny_config("vracer.learning_rate=1e30", "train.total_steps=200", "train.checkpoint_every=20",
