@@ -164,6 +164,8 @@ def analyze(run_dir: str, seed: int = 0, out: str | None = None, episodes: int =
             curves[name(s, b)] = (np.asarray([r["env_steps"] for r in mine]),
                                    np.asarray([r["demo_return"] for r in mine]),
                                    np.asarray([r["background_return"] for r in mine]))
+            if mine and "negative_return" in mine[0]:
+                curves[name(s, b)] += (np.asarray([r["negative_return"] for r in mine]),)
         save("demo_vs_background", plots.demo_vs_background(curves))
 
     model = None

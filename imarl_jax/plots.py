@@ -50,13 +50,16 @@ def training_curves(curves: Mapping[str, tuple[np.ndarray, np.ndarray]], ylabel:
     return fig
 
 
-def demo_vs_background(curves: Mapping[str, tuple[np.ndarray, np.ndarray, np.ndarray]]):
-    """Learned-reward return per agent-trajectory of demonstration and background minibatches,
-    against environment steps (means over the reward updates of each log interval)."""
+def demo_vs_background(curves: Mapping[str, tuple[np.ndarray, ...]]):
+    """Learned-reward return per agent-trajectory of demonstration and background minibatches
+    (and of the negatives, a fourth array, where the run has them), against environment steps
+    (means over the reward updates of each log interval)."""
     fig, ax = plt.subplots(figsize=(6.4, 4.0))
-    for label, (steps, demo, background) in curves.items():
+    for label, (steps, demo, background, *negatives) in curves.items():
         line, = ax.plot(steps, demo, label=f"{label} demonstrations")
         ax.plot(steps, background, color=line.get_color(), linestyle="--", label=f"{label} background")
+        if negatives:
+            ax.plot(steps, negatives[0], color=line.get_color(), linestyle=":", label=f"{label} negatives")
     ax.set_xlabel("environment steps")
     ax.set_ylabel("learned-reward return per agent")
     ax.set_title("Demonstrations vs background under the learned reward", fontsize=10)
