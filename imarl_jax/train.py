@@ -436,6 +436,7 @@ class Trainer:
         newest = replay.finished_episodes(state.replay, 1)
         fresh = newest.valid & (step - newest.age > state.gcl.background.last_insert_step)
         state = self._insert_episode(state, newest.replace(valid=fresh), 0, step, demos)
+
         def one_step(g, k):
             return gcl.update(g, k, hp.gcl, self.reward_fn, self.reward_optimizer, demos, self._rescale(state),
                               cfg.demo_batch, cfg.background_batch, cfg.pooling, self.negative_batch)
