@@ -110,6 +110,10 @@ class GclConfig:
                                  "one (not in SPEC 5): extra samples of the partition function")
     negative_batch: int = spec(16, low=1, doc="M3 negative trajectories per reward update (with gcl.negatives)")
     reward_input: str = spec("state", choices=("state", "state_action"), doc="reference: the state")
+    policy_reward: str = spec("own", choices=("own", "mean"),
+                              doc="what replay gives each agent's policy: its own learned reward (SPEC 5) or "
+                                  "the mean over the agents at that step, a shared team reward like the "
+                                  "forward RL's global rotation (not in SPEC; also for reward.from)")
     reward_every: int = spec(10_000, low=1, doc="environment steps between reward updates (reference: 5000)")
     reward_steps: int = spec(1, low=1, doc="Adam steps per reward update, each on a fresh minibatch "
                              "(SPEC 5: 1)")

@@ -193,12 +193,21 @@ class Trainer:
         x = jnp.concatenate([obs, action], axis=-1) if self.config.gcl.reward_input == "state_action" else obs
         return self.reward_network.apply(params, x)
 
+    def _agent_rewards(self, learned: jax.Array) -> jax.Array:
+        """Learned rewards [..., N] -> what replay gives each agent: its own (SPEC 5) or, with
+        `gcl.policy_reward: mean`, the agents' mean at that step. Why the option: the forward RL
+        mills on a reward shared by the school, and a mill is a collective state that no single
+        fish reaches by improving its own reward alone (RESULTS, session 19)."""
+        if self.config.gcl.policy_reward == "mean":
+            return jnp.broadcast_to(jnp.mean(learned, axis=-1, keepdims=True), learned.shape)
+        return learned
+
     def _replay_reward(self, state: TrainState, scaled_obs: jax.Array, action: jax.Array, env_reward: jax.Array):
         """The reward that replay stores for a transition."""
         if state.gcl is not None:
-            return self.reward_fn(state.gcl.params, scaled_obs, action)
+            return self._agent_rewards(self.reward_fn(state.gcl.params, scaled_obs, action))
         if self.frozen_reward is not None:
-            return self.frozen_reward(scaled_obs * state.scaler.std + state.scaler.mean, action)
+            return self._agent_rewards(self.frozen_reward(scaled_obs * state.scaler.std + state.scaler.mean, action))
         return env_reward
 
     def _policy_log_prob(self, params, obs, action):
@@ -424,8 +433,8 @@ class Trainer:
         # The shifted last chunk rewrites rows with the values they already have.
         def chunk(start, c, index, fresh, reward):
             take = lambda x: jax.lax.dynamic_slice_in_dim(x, start, c)  # noqa: E731
-            return jax.lax.dynamic_update_slice_in_dim(reward, self.reward_fn(params, take(mem.obs), take(mem.action)),
-                                                       start, 0)
+            rows = self._agent_rewards(self.reward_fn(params, take(mem.obs), take(mem.action)))
+            return jax.lax.dynamic_update_slice_in_dim(reward, rows, start, 0)
         reward = replay.over_row_chunks(mem.rows, self.config.gcl.refresh_chunk, chunk, mem.reward, min_chunks=1)
         mem = replay.set_rewards(mem, reward)
         mem = replay.refresh_final_values(mem, self._value_fn(state.policy_params))

@@ -161,6 +161,24 @@ def test_negatives_and_the_reward_encoder_train_end_to_end(irl_run, tmp_path):
         train.make_train(missing)
 
 
+def test_mean_policy_reward_gives_every_agent_the_school_mean(irl_run, tmp_path):
+    """gcl.policy_reward: mean. Replay holds, for every agent, the mean over the agents of the
+    current learned reward (at insertion and after each refresh); the GCL returns stay per agent."""
+    config, _, _ = irl_run
+    overrides = [*TINY_IRL, f"gcl.demos={config.gcl.demos}", "gcl.policy_reward=mean",
+                 "train.total_steps=80", "train.checkpoint_every=80"]
+    mean_config = cfg.from_dict(cfg.apply_overrides({}, overrides))
+    runner.run(mean_config, str(tmp_path / "run"), num_seeds=1, progress=False, echo=lambda *a: None)
+    _, state, _ = checkpoint.restore(str(tmp_path / "run"))
+    s = jax.tree_util.tree_map(lambda x: x[0], state)
+    own = np.asarray(train.make_train(mean_config).reward_fn(s.gcl.params, s.replay.obs, s.replay.action))
+    assert own.shape[-1] == 4 and np.std(own, axis=-1).max() > 1e-4   # the agents' own rewards differ
+    expected = np.broadcast_to(own.mean(axis=-1, keepdims=True), own.shape)
+    np.testing.assert_allclose(s.replay.reward, expected, rtol=1e-5, atol=1e-6)
+    rows = [json.loads(line) for line in open(tmp_path / "run" / "metrics.jsonl")]
+    assert rows[-1]["reward_updates"] == 20 and np.isfinite(rows[-1]["demo_return"])
+
+
 def test_gcl_config_errors(tmp_path):
     with pytest.raises(cfg.ConfigError, match="gcl.pooling"):
         cfg.from_dict(cfg.apply_overrides({}, ["gcl.pooling=some"]))
