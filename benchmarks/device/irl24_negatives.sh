@@ -1,0 +1,18 @@
+#!/usr/bin/env bash
+# The 24-neighbour swarm IRL with zone-model schools as negatives and a reward step of 1e-3
+# (RESULTS session 19: all 4 seeds at 0.64-0.73 by 2.05 M steps on an H200), detached, to the
+# protocol's 5 M steps if the lease allows. Run from the repository root on the device:
+#
+#   bash benchmarks/device/irl24_negatives.sh [TIME_LIMIT_S] [train arguments ...]   # starts, returns
+#   bash benchmarks/device/detached.sh watch runs/irl24neg 540                       # then, each call
+#
+# The negatives file (about 260 MB, too large to carry) is generated here first, seconds on a GPU.
+set -euo pipefail
+limit=${1:-1500}; shift || true
+negatives=data/swarm_school_24_neighbours.npz
+[ -f "$negatives" ] || python -m imarl_jax.demos swarm --num 20 --min-rotation 0 --seed 7 \
+    --set env.num_neighbours=24 --set env.orientation_width=6 --out "$negatives" --no-progress
+XLA_FLAGS=${XLA_FLAGS:---xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL} \
+  bash benchmarks/device/detached.sh start runs/irl24neg --config configs/swarm_irl_24_neighbours.yaml --seeds 4 \
+    --set gcl.negatives="$negatives" --set gcl.learning_rate=0.001 --set train.checkpoint_every=1000000 \
+    --set train.keep_checkpoints=1 --time-limit "$limit" "$@"
