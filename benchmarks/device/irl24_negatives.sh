@@ -6,7 +6,8 @@
 #   bash benchmarks/device/irl24_negatives.sh [TIME_LIMIT_S] [train arguments ...]   # starts, returns
 #   bash benchmarks/device/detached.sh watch runs/irl24neg 540                       # then, each call
 #
-# The negatives file (about 260 MB, too large to carry) is generated here first, seconds on a GPU.
+# The negatives file (about 260 MB, too large to carry) is generated here first (session 19: inside
+# a 158 s call with three benchmarks on an H200).
 set -euo pipefail
 limit=${1:-1500}; shift || true
 negatives=data/swarm_school_24_neighbours.npz
