@@ -110,7 +110,7 @@ def _restore_by_path(path: str, shapes, error: Exception):
         for key in key_path:
             name = getattr(key, "name", getattr(key, "key", getattr(key, "idx", None)))
             if isinstance(node, dict):
-                node = node.get(name, node.get(str(name))) if name not in node else node[name]
+                node = node[name] if name in node else node.get(str(name))   # orbax may store int keys as str
             elif isinstance(node, (list, tuple)) and isinstance(name, int) and name < len(node):
                 node = node[name]
             else:
