@@ -487,4 +487,25 @@ def rollout_expert(env: SwarmEnv, key: jax.Array, zone: Zone | None = None, reco
     return traj
 
 
+def rollout_random(env: SwarmEnv, key: jax.Array):
+    """One episode of every fish turning uniformly at random inside the action box each step: what
+    an untrained policy does, so a counter-example for GCL's partition function (`gcl.negatives`)
+    where a reward learned from schools alone is flat. Same per-step dict as `rollout_expert`."""
+    k_reset, k_run = jax.random.split(key)
+    state, obs = env.reset(k_reset)
+    shape = (env.params.num_fish, env.act_dim)
+
+    def one_step(carry, k):
+        state, obs = carry
+        action = jax.random.uniform(k, shape, minval=env.action_low, maxval=env.action_high)
+        new, new_obs, reward, _, _, _ = env.step(state, action)
+        out = {"rotation": rotation(state.positions, state.headings),
+               "polarization": polarization(state.headings), "obs": obs, "actions": action,
+               "rewards": reward, "positions": state.positions, "headings": state.headings}
+        return (new, new_obs), out
+
+    _, traj = jax.lax.scan(one_step, (state, obs), jax.random.split(k_run, env.episode_length))
+    return traj
+
+
 base.register("swarm", SwarmParams, lambda params: SwarmEnv(params=params))

@@ -11,6 +11,7 @@ rewards[t] is the environment reward of that transition.
     python -m imarl_jax.demos swarm --num 50 --min-rotation 0.8 --seed 0 --out data/swarm_milling.npz
     python -m imarl_jax.demos swarm --tune ...   # CMA-ES on the radii first (SPEC section 1)
     python -m imarl_jax.demos from-run --run runs/NAME --episodes 100 --out data/NAME_expert.npz
+    python -m imarl_jax.demos random --num 20 --out runs/neg/random.npz   # swarm: uniform random turns
     python -m imarl_jax.demos summary FILE [FILE ...] [--from-step 500]   # swarm: order and geometry
 """
 
@@ -260,6 +261,19 @@ def make_swarm_demos(out: str, num: int = 50, min_rotation: float = 0.8, seed: i
     return out
 
 
+def make_random_swarm_episodes(out: str, num: int, seed: int = 0, env_options: dict | None = None) -> str:
+    """Episodes of uniformly random turns (`swarm.rollout_random`) in the demonstration format: the
+    dispersed fish of an untrained policy, as `gcl.negatives` (RESULTS session 21)."""
+    env = envs.make("swarm", **(env_options or {}))
+    keys = jax.random.split(jax.random.PRNGKey(seed), num)
+    traj = jax.device_get(jax.jit(jax.vmap(lambda k: swarm.rollout_random(env, k)))(keys))
+    arrays = {k: np.asarray(v, np.float32) for k, v in traj.items()}
+    meta = {"env": {"name": "swarm", **dataclasses.asdict(env.params)}, "seed": seed,
+            "policy": "uniform random in the action box", "package_version": __version__}
+    save(out, arrays, meta)
+    return out
+
+
 def record_from_run(run_dir: str, out: str, episodes: int, seed_index: int = 0, key: int = 0,
                     step: int | None = None) -> str:
     """Demonstrations from a trained policy's mean action (an expert made by RL), in the file
@@ -347,6 +361,11 @@ def main(argv: Sequence[str] | None = None) -> None:
     fr.add_argument("--key", type=int, default=0, help="random key of the rollouts (resets, noise)")
     fr.add_argument("--step", type=int, default=None, metavar="N",
                     help="record from the kept checkpoint of env step N (default: the light export)")
+    ra = sub.add_parser("random", help="swarm episodes of uniformly random turns (counter-examples for gcl.negatives)")
+    ra.add_argument("--num", type=int, default=20)
+    ra.add_argument("--seed", type=int, default=0)
+    ra.add_argument("--out", required=True)
+    ra.add_argument("--set", action="append", default=[], metavar="env.KEY=VALUE")
     su = sub.add_parser("summary", help="swarm episodes of demonstration files: order parameters and geometry")
     su.add_argument("files", nargs="+", metavar="FILE")
     su.add_argument("--from-step", type=int, default=0, help="average over the steps from this one on")
@@ -364,6 +383,12 @@ def main(argv: Sequence[str] | None = None) -> None:
         print(json.dumps({"out": path, "episodes": demos.num_episodes,
                           "return_mean": float(np.mean(demos.meta["returns"])),
                           "length_mean": float(demos.lengths.mean())}))
+        return
+    if args.command == "random":
+        if args.num < 1:
+            raise ConfigError("--num must be >= 1")
+        path = make_random_swarm_episodes(args.out, args.num, args.seed, _parse_env_sets(args.set))
+        print(json.dumps({"out": path, **swarm_summary(load(path, env_name="swarm"))}))
         return
     if args.num < 1 or args.batch < 1 or args.generations < 1:
         raise ConfigError("--num, --batch and --generations must be >= 1")

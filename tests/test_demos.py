@@ -1,5 +1,6 @@
 """Demonstration files: generation, round trip and rejection of bad files; CMA-ES objective."""
 
+import json
 import subprocess
 import sys
 
@@ -111,12 +112,36 @@ def test_bad_files_are_rejected_clearly(demo_file, tmp_path):
 
 
 def test_cli_rejects_bad_input_with_exit_code_2(tmp_path):
-    for args in (["--set", "env.radius=1"], ["--num", "0"], ["--min-rotation", "1.5"], ["--set", "train.seed=1"]):
-        proc = subprocess.run([sys.executable, "-m", "imarl_jax.demos", "swarm", "--out", str(tmp_path / "x.npz"), *args],
+    for args in (["swarm", "--set", "env.radius=1"], ["swarm", "--num", "0"], ["swarm", "--min-rotation", "1.5"],
+                 ["swarm", "--set", "train.seed=1"], ["random", "--num", "0"]):
+        proc = subprocess.run([sys.executable, "-m", "imarl_jax.demos", *args, "--out", str(tmp_path / "x.npz")],
                               capture_output=True, text=True, timeout=120)
         assert proc.returncode == 2, proc.stderr
         assert len(proc.stderr.strip().splitlines()) == 1 and proc.stderr.startswith("error: ")
         assert "Traceback" not in proc.stderr
+
+
+def test_random_episodes_are_uniform_turns_in_the_demo_format(tmp_path, capsys):
+    """`demos random`: counter-examples for gcl.negatives. Each recorded action is inside the box,
+    moves s_t to s_{t+1} through the environment's step, and the turns are spread over the box."""
+    out = str(tmp_path / "random.npz")
+    demos.main(["random", "--num", "3", "--seed", "1", "--out", out,
+                *[f"--set=env.{k}={v}" for k, v in SMALL.items()]])
+    printed = json.loads(capsys.readouterr().out)
+    d = demos.load(out, env_name="swarm", obs_dim=15, act_dim=2, num_agents=6)
+    assert printed["episodes"] == 3 and d.meta["policy"].startswith("uniform random")
+    env = envs.make("swarm", **SMALL)
+    assert np.all(np.abs(d.actions) <= env.action_high)
+    # Uniform on [-a, a]: mean |action| is a / 2, not piled on the bound as the zone model's can be.
+    np.testing.assert_allclose(np.abs(d.actions).mean(), env.action_high / 2, rtol=0.05)
+    for t in (0, 17):
+        s = swarm.SwarmState(jnp.asarray(d.extras["positions"][2, t]), jnp.asarray(d.extras["headings"][2, t]),
+                             jnp.int32(t))
+        np.testing.assert_allclose(np.asarray(env.observe(s)), d.obs[2, t], atol=1e-5)
+        nxt, _, reward, *_ = env.step(s, jnp.asarray(d.actions[2, t]))
+        np.testing.assert_allclose(np.asarray(nxt.headings), d.extras["headings"][2, t + 1], atol=1e-5)
+        np.testing.assert_allclose(np.asarray(reward), d.rewards[2, t], atol=1e-6)
+    assert not np.allclose(d.actions[0], d.actions[1])  # episodes draw their own turns
 
 
 def test_cmaes_objective_averages_the_whole_episode():
