@@ -6,14 +6,22 @@
 #   bash benchmarks/device/irl24_negatives.sh [TIME_LIMIT_S] [train arguments ...]   # starts, returns
 #   bash benchmarks/device/detached.sh watch runs/irl24neg 540                       # then, each call
 #
+# NEGATIVES=random takes 20 episodes of uniformly random turns instead (`demos random`: the
+# dispersed fish of an untrained policy; RESULTS session 21) into runs/irl24rneg.
 # The negatives file (about 260 MB, too large to carry) is generated here first (session 19: inside
 # a 158 s call with three benchmarks on an H200).
 set -euo pipefail
 limit=${1:-1500}; shift || true
-negatives=data/swarm_school_24_neighbours.npz
-[ -f "$negatives" ] || python -m imarl_jax.demos swarm --num 20 --min-rotation 0 --seed 7 \
-    --set env.num_neighbours=24 --set env.orientation_width=6 --out "$negatives" --no-progress
+E="--set env.num_neighbours=24"
+if [ "${NEGATIVES:-school}" = random ]; then
+  negatives=data/swarm_random_24_neighbours.npz; run=runs/irl24rneg
+  [ -f "$negatives" ] || python -m imarl_jax.demos random --num 20 --seed 7 $E --out "$negatives"
+else
+  negatives=data/swarm_school_24_neighbours.npz; run=runs/irl24neg
+  [ -f "$negatives" ] || python -m imarl_jax.demos swarm --num 20 --min-rotation 0 --seed 7 \
+      $E --set env.orientation_width=6 --out "$negatives" --no-progress
+fi
 XLA_FLAGS=${XLA_FLAGS:---xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL} \
-  bash benchmarks/device/detached.sh start runs/irl24neg --config configs/swarm_irl_24_neighbours.yaml --seeds 4 \
+  bash benchmarks/device/detached.sh start $run --config configs/swarm_irl_24_neighbours.yaml --seeds 4 \
     --set gcl.negatives="$negatives" --set gcl.learning_rate=0.001 --set train.checkpoint_every=1000000 \
     --set train.keep_checkpoints=1 --time-limit "$limit" "$@"
