@@ -12,6 +12,7 @@ rewards[t] is the environment reward of that transition.
     python -m imarl_jax.demos swarm --tune ...   # CMA-ES on the radii first (SPEC section 1)
     python -m imarl_jax.demos from-run --run runs/NAME --episodes 100 --out data/NAME_expert.npz
     python -m imarl_jax.demos random --num 20 --out runs/neg/random.npz   # swarm: uniform random turns
+    python -m imarl_jax.demos merge A.npz B.npz --out AB.npz   # the episodes of both, one file
     python -m imarl_jax.demos summary FILE [FILE ...] [--from-step 500]   # swarm: order and geometry
 """
 
@@ -135,6 +136,30 @@ def load(path: str, env_name: str | None = None, obs_dim: int | None = None,
         fail(f"lengths must lie in [1, {t}]")
     return Demos(obs=obs, actions=actions, rewards=rewards, meta=meta, extras=extras,
                  lengths=lengths.astype(np.int32))
+
+
+def merge(paths: Sequence[str], out: str) -> str:
+    """One file with the episodes of all `paths`, in order (e.g. two kinds of `gcl.negatives`).
+    They must share environment, steps, agents and dimensions; the merged meta keeps the first
+    file's environment (which fixes the dimensions) and every source's own meta."""
+    parts = [load(path) for path in paths]
+    first = parts[0]
+    for path, part in zip(paths[1:], parts[1:]):
+        if part.meta["env"].get("name") != first.meta["env"].get("name"):
+            raise DemoFileError(f"{path}: made for environment {part.meta['env'].get('name')!r}, "
+                                f"not {first.meta['env'].get('name')!r} as {paths[0]}")
+        if part.obs.shape[1:] != first.obs.shape[1:] or part.actions.shape[1:] != first.actions.shape[1:]:
+            raise DemoFileError(f"{path}: episodes of shape {list(part.obs.shape[1:])}, not "
+                                f"{list(first.obs.shape[1:])} as {paths[0]}")
+        if set(part.extras) != set(first.extras):
+            raise DemoFileError(f"{path}: records {sorted(part.extras)}, not {sorted(first.extras)} as {paths[0]}")
+    arrays = {key: np.concatenate([getattr(p, key) for p in parts]) for key in ("obs", "actions", "rewards", "lengths")}
+    arrays.update({key: np.concatenate([p.extras[key] for p in parts]) for key in first.extras})
+    meta = {"env": first.meta["env"], "package_version": __version__,
+            "merged_from": [{"file": os.path.abspath(path), "episodes": p.num_episodes, "meta": p.meta}
+                            for path, p in zip(paths, parts)]}
+    save(out, arrays, meta)
+    return out
 
 
 # ----------------------------------------------------------------------------- generation
@@ -366,6 +391,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     ra.add_argument("--seed", type=int, default=0)
     ra.add_argument("--out", required=True)
     ra.add_argument("--set", action="append", default=[], metavar="env.KEY=VALUE")
+    me = sub.add_parser("merge", help="one file with the episodes of several (same environment and shapes)")
+    me.add_argument("files", nargs="+", metavar="FILE")
+    me.add_argument("--out", required=True)
     su = sub.add_parser("summary", help="swarm episodes of demonstration files: order parameters and geometry")
     su.add_argument("files", nargs="+", metavar="FILE")
     su.add_argument("--from-step", type=int, default=0, help="average over the steps from this one on")
@@ -383,6 +411,10 @@ def main(argv: Sequence[str] | None = None) -> None:
         print(json.dumps({"out": path, "episodes": demos.num_episodes,
                           "return_mean": float(np.mean(demos.meta["returns"])),
                           "length_mean": float(demos.lengths.mean())}))
+        return
+    if args.command == "merge":
+        path = merge(args.files, args.out)
+        print(json.dumps({"out": path, "episodes": load(path).num_episodes}))
         return
     if args.command == "random":
         if args.num < 1:

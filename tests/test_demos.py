@@ -121,7 +121,7 @@ def test_cli_rejects_bad_input_with_exit_code_2(tmp_path):
         assert "Traceback" not in proc.stderr
 
 
-def test_random_episodes_are_uniform_turns_in_the_demo_format(tmp_path, capsys):
+def test_random_episodes_are_uniform_turns_in_the_demo_format(demo_file, tmp_path, capsys):
     """`demos random`: counter-examples for gcl.negatives. Each recorded action is inside the box,
     moves s_t to s_{t+1} through the environment's step, and the turns are spread over the box."""
     out = str(tmp_path / "random.npz")
@@ -142,6 +142,20 @@ def test_random_episodes_are_uniform_turns_in_the_demo_format(tmp_path, capsys):
         np.testing.assert_allclose(np.asarray(nxt.headings), d.extras["headings"][2, t + 1], atol=1e-5)
         np.testing.assert_allclose(np.asarray(reward), d.rewards[2, t], atol=1e-6)
     assert not np.allclose(d.actions[0], d.actions[1])  # episodes draw their own turns
+
+    # `demos merge`: the episodes of both files in order, each source's meta kept.
+    merged = str(tmp_path / "merged.npz")
+    demos.main(["merge", demo_file, out, "--out", merged])
+    m, z = demos.load(merged, env_name="swarm"), demos.load(demo_file)
+    assert m.num_episodes == 6 and [p["episodes"] for p in m.meta["merged_from"]] == [3, 3]
+    np.testing.assert_array_equal(m.obs[:3], z.obs)
+    np.testing.assert_array_equal(m.extras["headings"][3:], d.extras["headings"])
+    np.testing.assert_array_equal(m.lengths, np.full(6, 40))
+    other = str(tmp_path / "longer.npz")
+    demos.main(["random", "--num", "1", "--out", other, *[f"--set=env.{k}={v}" for k, v in SMALL.items()],
+                "--set=env.episode_length=50"])
+    with pytest.raises(demos.DemoFileError, match="longer.npz: episodes of shape"):
+        demos.merge([demo_file, other], str(tmp_path / "bad.npz"))
 
 
 def test_cmaes_objective_averages_the_whole_episode():
