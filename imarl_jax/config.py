@@ -49,6 +49,8 @@ class TrainConfig:
     tensorboard: bool = spec(False)
     progress: bool = spec(True, doc="show a progress bar")
     eval_episodes: int = spec(2, low=0, doc="mean-policy episodes rolled out for the run's light export")
+    scan_unroll: int = spec(1, low=1, doc="iterations per trip of the compiled loop over a block (speed "
+                            "only: fewer loop trips, each waiting for its predicate; 1: not unrolled)")
 
 
 @dataclasses.dataclass(frozen=True)

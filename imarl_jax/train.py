@@ -315,7 +315,8 @@ class Trainer:
     def _block(self, state: TrainState, hp: HParams, start: jax.Array, length: int) -> TrainState:
         def body(s, i):
             return self.iteration(s, hp, start + i, learning=True), None
-        return jax.lax.scan(body, state, jnp.arange(length, dtype=jnp.int32))[0]
+        return jax.lax.scan(body, state, jnp.arange(length, dtype=jnp.int32),
+                            unroll=min(self.config.train.scan_unroll, length))[0]
 
     def _block_end(self, state: TrainState, hp: HParams, end: jax.Array, length: int, demos) -> TrainState:
         """The amortised events due at the end of the block of `length` iterations before `end`."""

@@ -215,6 +215,23 @@ def test_scheduled_reset_equals_the_reset_on_every_step(trainer):
         np.asarray(a), np.asarray(b), err_msg=jax.tree_util.keystr(path)), scheduled, everywhere)
 
 
+def test_unrolled_scan_trains_the_same(trainer):
+    """`train.scan_unroll` only changes how many iterations one loop trip runs (block length 5
+    here: an unroll of 2 leaves a remainder trip): the state after learning is the same."""
+    hp = trainer.hparams()
+    n = trainer.learning_starts() + 2 * trainer.block_length
+    plain, _ = train.make_advance(trainer, n)(train.init_states(trainer, [0]), hp, jnp.int32(0))
+    unrolled_trainer = train.make_train(tiny_config("train.scan_unroll=2"))
+    unrolled, _ = train.make_advance(unrolled_trainer, n)(train.init_states(unrolled_trainer, [0]), hp, jnp.int32(0))
+    assert int(plain.refer.num_updates[0]) > 0
+    block = jax.make_jaxpr(lambda s: unrolled_trainer._block(s, hp, jnp.int32(0), 5))(
+        jax.tree_util.tree_map(lambda x: x[0], train.init_states(unrolled_trainer, [0])))
+    assert "unroll=2" in str(block)  # the option reaches the scan
+    jax.tree_util.tree_map_with_path(lambda path, a, b: np.testing.assert_allclose(
+        np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6, err_msg=jax.tree_util.keystr(path)),
+        plain, unrolled)
+
+
 def test_vmapped_seeds_equal_single_seed_runs(trainer):
     hp = trainer.hparams()
     advance = train.make_advance(trainer, 25)
