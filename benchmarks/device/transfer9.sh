@@ -9,7 +9,7 @@
 # Each run: configs/quickstart.yaml's 200-step episodes and 4 environments, 9 neighbours in view,
 # 4 policy seeds vmapped, 600k steps (TIME_LIMIT seconds at most, default 150), then 10
 # policy-mean episodes per seed. H100 (session 22): 52-58 s of run wall time per run at 25 or
-# 50 fish, about 90 s per run with start and evaluation (the 50-fish evaluation the slowest part).
+# 50 fish; the 320 s call held three runs and part of the fourth's evaluation (the slowest part).
 # Light directories come back in $OUT/transfer9.tar.
 set -uo pipefail
 reward=$1; shift

@@ -2,7 +2,7 @@
 # Issue 3's A/B of `train.scan_unroll` (iterations per trip of the block loop) on the swarm forward
 # RL, 1 seed, with the default XLA flags and with command buffers (the loop kept on the device).
 # One JSON line per case from benchmarks/train_throughput.py, each tagged with its unroll and flags;
-# into $OUT/unroll_ab.jsonl when $OUT is set. About 25 s per case on an H200.
+# into $OUT/unroll_ab.jsonl when $OUT is set. Not timed yet; session 19's 1-seed case compiled in 16 s on an H200.
 #
 #   bash benchmarks/device/unroll_ab.sh [UNROLLS ...]     # default: 1 4 16
 set -uo pipefail
