@@ -35,27 +35,36 @@ def rollout_policy(trainer, params, scaler, key: jax.Array, num_episodes: int, r
                    sample: bool = False):
     """K episodes in parallel with the policy mean (with `sample`, actions drawn from the policy);
     returns per-step arrays [K, T, ...]."""
+    return jax.jit(make_rollout(trainer, num_episodes, record, sample))(params, scaler, key)
+
+
+def make_rollout(trainer, num_episodes: int, record: bool = False, sample: bool = False):
+    """The pure `rollout(params, scaler, key)` behind `rollout_policy`: vmap it over stacked params
+    and scalers to roll out several seeds in one program."""
     env = trainer.env
 
-    def episode(k):
-        k_reset, k_run = jax.random.split(k)
-        state, obs = env.reset(k_reset)
+    def rollout(params, scaler, key):
+        def episode(k):
+            k_reset, k_run = jax.random.split(k)
+            state, obs = env.reset(k_reset)
 
-        def step(carry, kk):
-            state, obs = carry
-            action, std = _act(trainer, params, scaler, obs, jax.random.fold_in(kk, 1), sample)  # kk stays the env's
-            new, new_obs, reward, terminated, truncated, info = env.step(state, action, kk)
-            out = {"reward": reward, "done": jnp.any(terminated | truncated), **info,
-                   **_action_diagnostics(trainer, action, std)}
-            if record:
-                out.update(obs=obs, action=action, positions=getattr(state, "positions", obs),
-                           headings=getattr(state, "headings", obs))
-            return (new, new_obs), out
+            def step(carry, kk):
+                state, obs = carry
+                action, std = _act(trainer, params, scaler, obs, jax.random.fold_in(kk, 1), sample)  # kk stays the env's
+                new, new_obs, reward, terminated, truncated, info = env.step(state, action, kk)
+                out = {"reward": reward, "done": jnp.any(terminated | truncated), **info,
+                       **_action_diagnostics(trainer, action, std)}
+                if record:
+                    out.update(obs=obs, action=action, positions=getattr(state, "positions", obs),
+                               headings=getattr(state, "headings", obs))
+                return (new, new_obs), out
 
-        _, traj = jax.lax.scan(step, (state, obs), jax.random.split(k_run, env.episode_length))
-        return traj
+            _, traj = jax.lax.scan(step, (state, obs), jax.random.split(k_run, env.episode_length))
+            return traj
 
-    return jax.jit(jax.vmap(episode))(jax.random.split(key, num_episodes))
+        return jax.vmap(episode)(jax.random.split(key, num_episodes))
+
+    return rollout
 
 
 def _act(trainer, params, scaler, obs, key, sample: bool):
@@ -100,6 +109,15 @@ def summarise(traj: dict) -> dict:
 def load_policy(run_dir: str, seed_index: int = 0, step: int | None = None, env_overrides: Sequence[str] = ()):
     """(trainer, policy params, scaler, seeds, export) of one seed, from the light export;
     `env_overrides` ("env.KEY=VALUE") change the environment the trainer builds."""
+    trainer, params, scaler, seeds, export = load_policies(run_dir, [seed_index], step, env_overrides)
+    first = lambda x: x[0]  # noqa: E731
+    return trainer, jax.tree_util.tree_map(first, params), jax.tree_util.tree_map(first, scaler), seeds, export
+
+
+def load_policies(run_dir: str, seed_indices: Sequence[int], step: int | None = None,
+                  env_overrides: Sequence[str] = ()):
+    """As `load_policy`, for several seeds: params and scaler stacked on a leading axis in the
+    order of `seed_indices`."""
     from envs.schema import ConfigError
     from imarl_jax import checkpoint, train
     from imarl_jax.config import load_config
@@ -110,10 +128,12 @@ def load_policy(run_dir: str, seed_index: int = 0, step: int | None = None, env_
     config = load_config(os.path.join(run_dir, "config.yaml"), env_overrides)
     export = checkpoint.load_export(run_dir, step)
     seeds = export["meta"]["seeds"]
-    if not 0 <= seed_index < len(seeds):
-        raise ConfigError(f"--seed: {seed_index} is out of range; the run has seeds 0..{len(seeds) - 1}")
+    for i in seed_indices:
+        if not 0 <= i < len(seeds):
+            raise ConfigError(f"--seed: {i} is out of range; the run has seeds 0..{len(seeds) - 1}")
     trainer = train.make_train(config, load_data=False)
-    pick = lambda x: jnp.asarray(np.asarray(x)[seed_index])  # noqa: E731
+    index = np.asarray(seed_indices, dtype=np.int64)
+    pick = lambda x: jnp.asarray(np.asarray(x)[index])  # noqa: E731
     params = jax.tree_util.tree_map(pick, export["policy_params"])
     s = export["scaler"]
     scaler = train.Scaler(mean=pick(s["mean"]), std=pick(s["std"]), fitted=pick(s["fitted"]))
@@ -134,14 +154,26 @@ def batch_label(run_dir: str, index: int) -> dict:
 
 def evaluate_run(run_dir: str, seed_index: int = 0, episodes: int = 10, key: int = 12345,
                  env_overrides: Sequence[str] = (), sample: bool = False, step: int | None = None) -> dict:
-    trainer, params, scaler, seeds, export = load_policy(run_dir, seed_index, step, env_overrides=env_overrides)
-    traj = rollout_policy(trainer, params, scaler, jax.random.PRNGKey(key), episodes, sample=sample)
-    out = {"run": run_dir, "seed": seeds[seed_index], **batch_label(run_dir, seed_index),
-           "env_steps": int(np.asarray(export["env_steps"])[seed_index]), "policy": "sample" if sample else "mean"}
-    if env_overrides:
-        out["env_overrides"] = list(env_overrides)
-    out.update(summarise(jax.device_get(traj)))
-    return out
+    return evaluate_seeds(run_dir, [seed_index], episodes, key, env_overrides, sample, step)[0]
+
+
+def evaluate_seeds(run_dir: str, seed_indices: Sequence[int], episodes: int = 10, key: int = 12345,
+                   env_overrides: Sequence[str] = (), sample: bool = False, step: int | None = None) -> list[dict]:
+    """`evaluate_run` of several seeds in one compiled program (vmapped over the seeds; each seed
+    sees the same episode keys, as separate calls would): one compile instead of one per seed,
+    which dominated evaluation on a GPU (session 22: 50 fish took longer than training)."""
+    trainer, params, scaler, seeds, export = load_policies(run_dir, seed_indices, step, env_overrides=env_overrides)
+    rollout = make_rollout(trainer, episodes, sample=sample)
+    trajs = jax.device_get(jax.jit(jax.vmap(rollout, in_axes=(0, 0, None)))(params, scaler, jax.random.PRNGKey(key)))
+    reports = []
+    for j, i in enumerate(seed_indices):
+        out = {"run": run_dir, "seed": seeds[i], **batch_label(run_dir, i),
+               "env_steps": int(np.asarray(export["env_steps"])[i]), "policy": "sample" if sample else "mean"}
+        if env_overrides:
+            out["env_overrides"] = list(env_overrides)
+        out.update(summarise(jax.tree_util.tree_map(lambda x: x[j], trajs)))
+        reports.append(out)
+    return reports
 
 
 def evaluate_in_gymnasium(run_dir: str, gym_id: str, seed_index: int = 0, episodes: int = 10, key: int = 12345,
@@ -183,11 +215,6 @@ def main(argv: Sequence[str] | None = None) -> None:
         from envs.schema import ConfigError
         raise ConfigError("--set: not with --gymnasium (the referee's environment is Gymnasium's own)")
 
-    def one(i):
-        if args.gymnasium:
-            return evaluate_in_gymnasium(args.run, args.gymnasium, i, args.episodes, sample=args.sample, step=args.step)
-        return evaluate_run(args.run, i, args.episodes, env_overrides=args.set, sample=args.sample, step=args.step)
-
     if args.all_seeds:
         from imarl_jax import checkpoint
         seeds_file = os.path.join(args.run, "seeds.json")
@@ -196,10 +223,17 @@ def main(argv: Sequence[str] | None = None) -> None:
                 count = len(json.load(f))
         else:
             count = len(checkpoint.load_export(args.run, args.step)["meta"]["seeds"])
-        for i in range(count):
-            print(json.dumps(one(i)), flush=True)
+        indices = list(range(count))
     else:
-        print(json.dumps(one(args.seed)))
+        indices = [args.seed]
+    if args.gymnasium:  # the referee steps one CPU simulator at a time: seed by seed
+        reports = (evaluate_in_gymnasium(args.run, args.gymnasium, i, args.episodes, sample=args.sample, step=args.step)
+                   for i in indices)
+    else:
+        reports = evaluate_seeds(args.run, indices, args.episodes, env_overrides=args.set, sample=args.sample,
+                                 step=args.step)
+    for report in reports:
+        print(json.dumps(report), flush=True)
 
 
 main = cli_main(main)

@@ -274,6 +274,13 @@ def test_resume_continues_exactly_and_evaluate(tmp_path, capsys):
     sampled = evaluate.evaluate_run(str(tmp_path / "full"), seed_index=1, episodes=3, sample=True)
     assert sampled["policy"] == "sample" and np.isfinite(sampled["return_mean"])
     assert sampled["returns"] != report["returns"]  # the actions are drawn, not the mean
+    # Several seeds in one vmapped program report what each seed's own evaluation does.
+    both = evaluate.evaluate_seeds(str(tmp_path / "full"), [1, 0], episodes=3)
+    alone = evaluate.evaluate_run(str(tmp_path / "full"), seed_index=0, episodes=3)
+    assert [r["seed"] for r in both] == [1, 0]
+    for together, single in ((both[0], report), (both[1], alone)):
+        np.testing.assert_allclose(together["returns"], single["returns"], rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(together["rotation"], single["rotation"], rtol=1e-5, atol=1e-6)
     # The same policy in another environment (here a larger school): only env.* may change.
     bigger = evaluate.evaluate_run(str(tmp_path / "full"), seed_index=1, episodes=1,
                                    env_overrides=["env.num_fish=7"])
