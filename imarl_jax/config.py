@@ -117,6 +117,9 @@ class GclConfig:
                                   "the mean over the agents at that step, a shared team reward like the "
                                   "forward RL's global rotation (not in SPEC; also for reward.from)")
     reward_every: int = spec(10_000, low=1, doc="environment steps between reward updates (reference: 5000)")
+    freeze_after: int | None = spec(None, low=0, doc="environment steps after which the reward stops learning "
+                                    "and the policy goes on against it frozen (not in SPEC 5; RESULTS session 23); "
+                                    "none: it learns to the end")
     reward_steps: int = spec(1, low=1, doc="Adam steps per reward update, each on a fresh minibatch "
                              "(SPEC 5: 1)")
     demo_batch: int = spec(16, low=1, doc="M1 demonstration trajectories per reward update")

@@ -340,6 +340,9 @@ class Trainer:
                 # Only leaves the update changed are selected (replay observations are not).
                 return jax.tree_util.tree_map(lambda a, b: b if a is b else jnp.where(mine, a, b), new, s)
             due = learned & self._crossed(end * e, length * e, self.config.gcl.reward_every)
+            freeze = self.config.gcl.freeze_after
+            if freeze is not None:  # static, so the cond stays a cond under the seed vmap
+                due = due & (end * e <= freeze)
             state = jax.lax.cond(due, reward_branch, lambda s: s, state)
         due = learned & self._crossed(end, length, self.refresh_iterations, starts)
         return jax.lax.cond(due, lambda s: self._refresh(s, hp), lambda s: s, state)

@@ -131,6 +131,27 @@ def test_frozen_reward_transfer_trains_on_the_learned_reward(irl_run, tmp_path):
     assert transfer.reward.from_run == run_dir
 
 
+def test_freeze_after_stops_the_reward_and_the_policy_trains_on(irl_run, tmp_path):
+    """gcl.freeze_after: the run equals the unfrozen one up to that step (its checkpoint there),
+    then the reward keeps those parameters while the policy goes on learning against them."""
+    config, run_dir, _ = irl_run
+    assert 120 in checkpoint.steps(run_dir)
+    frozen = cfg.from_dict(cfg.apply_overrides({}, [*TINY_IRL, f"gcl.demos={config.gcl.demos}", "gcl.freeze_after=120"]))
+    runner.run(frozen, str(tmp_path / "run"), num_seeds=2, progress=False, echo=lambda *a: None)
+    _, at_freeze, _ = checkpoint.restore(run_dir, step=120)
+    _, end, _ = checkpoint.restore(str(tmp_path / "run"))
+    for a, b in zip(jax.tree_util.tree_leaves(at_freeze.gcl.params), jax.tree_util.tree_leaves(end.gcl.params)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert int(end.env_steps[0]) == 240 and int(end.gcl.num_updates[0]) == int(at_freeze.gcl.num_updates[0]) == 40
+    moved = [not np.array_equal(np.asarray(a), np.asarray(b))
+             for a, b in zip(jax.tree_util.tree_leaves(at_freeze.policy_params), jax.tree_util.tree_leaves(end.policy_params))]
+    assert all(moved)
+    rows = [json.loads(line) for line in open(tmp_path / "run" / "metrics.jsonl")]
+    assert [r["reward_updates"] for r in rows if r["seed"] == 0][-1] == 40
+    with pytest.raises(cfg.ConfigError, match="gcl.freeze_after"):
+        cfg.from_dict(cfg.apply_overrides({}, ["gcl.freeze_after=-5"]))
+
+
 def test_negatives_and_the_reward_encoder_train_end_to_end(irl_run, tmp_path):
     """gcl.negatives (here the demonstrations again, standing in for another behaviour's episodes)
     get a controller of their own, cache rows and a logged return; the reward sees neighbours
