@@ -194,3 +194,19 @@ def load_frozen_reward(run_dir: str, seed_index: int = 0, step: int | None = Non
                               mean=pick(export["scaler"]["mean"]), std=pick(export["scaler"]["std"]),
                               network=train.make_reward_network(source),
                               state_action=source.gcl.reward_input == "state_action")
+
+
+def load_initial_policy(run_dir: str, seed_index: int, network, obs_dim: int, step: int | None = None):
+    """(policy params, observation mean, std) of seed `seed_index` of a run, checked against the
+    `network` that will use them (reward.init_policy)."""
+    from envs.schema import ConfigError
+
+    export = load_export(run_dir, step)  # load_frozen_reward has checked the run and the seed
+    pick = lambda x: jax.numpy.asarray(np.asarray(x)[seed_index])  # noqa: E731
+    params = jax.tree_util.tree_map(pick, export["policy_params"])
+    expected = jax.eval_shape(network.init, jax.random.PRNGKey(0), jax.ShapeDtypeStruct((1, obs_dim), np.float32))
+    shapes = lambda tree: {k: tuple(v.shape) for k, v in traverse_util.flatten_dict(tree, sep="/").items()}  # noqa: E731
+    if shapes(params) != shapes(expected):
+        raise ConfigError(f"reward.init_policy: the policy of {run_dir} has other networks than this config "
+                          "(networks.* must match)")
+    return params, pick(export["scaler"]["mean"]), pick(export["scaler"]["std"])

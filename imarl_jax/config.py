@@ -146,6 +146,9 @@ class RewardConfig:
     from_run: str | None = spec(None, key="from", doc="run directory whose learned reward is used")
     seed: int = spec(0, low=0, doc="which seed of that run (index into its seeds)")
     step: int | None = spec(None, low=0, doc="checkpoint step of that run (default: its latest)")
+    init_policy: bool = spec(False, doc="also start the policy and its observation scaling from that seed of "
+                             "that run: an IRL policy goes on against its own reward, frozen (needs the "
+                             "same networks; replay, optimiser and ReF-ER start afresh)")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -166,6 +169,8 @@ class Config:
         if self.vracer.mean_penalty and self.vracer.distribution == "squashed_normal":
             raise ConfigError("vracer.mean_penalty: only for a mean in action units (clipped_normal or normal); "
                               "the squashed normal's mean lives before the tanh")
+        if self.reward.init_policy and self.reward.from_run is None:
+            raise ConfigError("reward.init_policy: needs reward.from (the run whose policy starts this one)")
         if self.gcl.enabled and self.reward.from_run is not None:
             raise ConfigError("reward.from: a frozen learned reward needs gcl.enabled: false")
         if self.gcl.enabled:

@@ -116,6 +116,8 @@ class Trainer:
     reward_optimizer: Any
     frozen_reward: gcl.LearnedReward | None = None
     demos: gcl.DemoData | None = None   # host arrays; passed into the program, not baked into it
+    initial_params: Any = None          # reward.init_policy: the source run's policy ...
+    initial_scaler: "Scaler | None" = None  # ... and its fitted observation scaling
 
     @property
     def learns_reward(self) -> bool:
@@ -149,6 +151,10 @@ class Trainer:
         k_params, k_env, key = jax.random.split(key, 3)
         dummy = jnp.zeros((env.num_agents, env.obs_dim), jnp.float32)
         params = self.network.init(k_params, dummy)
+        if self.initial_params is not None:
+            params = self.initial_params
+        scaler = self.initial_scaler or Scaler(mean=jnp.zeros((env.obs_dim,)), std=jnp.ones((env.obs_dim,)),
+                                               fitted=jnp.bool_(False))
         env_state, obs = jax.vmap(env.reset)(jax.random.split(k_env, e))
         mem = replay.init(cfg.replay.capacity, e, env.num_agents, env.obs_dim, env.act_dim, env.episode_length)
         zeros_e = jnp.zeros((e,), jnp.float32)
@@ -159,8 +165,7 @@ class Trainer:
             episodes=EpisodeTracker(returns=zeros_e, length=jnp.zeros((e,), jnp.int32),
                                     info={k: zeros_e for k in self.info_keys}),
             refer=vracer.ReferState.init(hp.vracer),
-            scaler=Scaler(mean=jnp.zeros((env.obs_dim,)), std=jnp.ones((env.obs_dim,)), fitted=jnp.bool_(False)),
-            key=key, env_steps=jnp.int32(0), metrics=self._zero_metrics(), gcl=gcl_state)
+            scaler=scaler, key=key, env_steps=jnp.int32(0), metrics=self._zero_metrics(), gcl=gcl_state)
 
     def _init_gcl_state(self, key: jax.Array, policy_params) -> gcl.GCLState:
         env, demos = self.env, self.demos
@@ -326,7 +331,8 @@ class Trainer:
         first = (end >= starts) & ~learned  # replay reached start_size during this block
         # Two conds on one predicate: in one branch XLA copied the whole observation field twice
         # (the in-place rescaling loop, then the reward refresh loop; CPU HLO, 24 neighbours).
-        state = jax.lax.cond(first, lambda s: self._fit_scaler(s, hp), lambda s: s, state)
+        if self.initial_scaler is None:  # a started policy keeps the scaling it learned with
+            state = jax.lax.cond(first, lambda s: self._fit_scaler(s, hp), lambda s: s, state)
         if self.learns_reward:
             state = jax.lax.cond(first, lambda s: self._start_gcl(s, hp, step, demos), lambda s: s, state)
         if self.learns_reward:
@@ -568,15 +574,18 @@ def make_train(config: Config, load_data: bool = True) -> Trainer:
     updates = max(1, int(round(config.train.updates_per_step * config.train.num_envs)))
     info_keys = tuple(getattr(env, "info_keys", ()))  # per-step metrics the environment reports
     demos = load_demo_data(config, env) if config.gcl.enabled and load_data else None
-    frozen = None
+    frozen, initial_params, initial_scaler = None, None, None
     if config.reward.from_run is not None and load_data:
         from imarl_jax import checkpoint
-        frozen = checkpoint.load_frozen_reward(config.reward.from_run, config.reward.seed, config.reward.step,
-                                               env=env)
+        r = config.reward
+        frozen = checkpoint.load_frozen_reward(r.from_run, r.seed, r.step, env=env)
+        if r.init_policy:
+            initial_params, mean, std = checkpoint.load_initial_policy(r.from_run, r.seed, network, env.obs_dim, r.step)
+            initial_scaler = Scaler(mean=mean, std=std, fitted=jnp.bool_(True))
     return Trainer(config=config, env=env, network=network, policy=policy,
                    optimizer=vracer.make_optimizer(v), updates_per_iteration=updates, info_keys=info_keys,
                    reward_network=make_reward_network(config), reward_optimizer=gcl.make_optimizer(config.gcl),
-                   frozen_reward=frozen, demos=demos)
+                   frozen_reward=frozen, demos=demos, initial_params=initial_params, initial_scaler=initial_scaler)
 
 
 def make_reward_network(config: Config) -> networks.Reward:

@@ -152,6 +152,33 @@ def test_freeze_after_stops_the_reward_and_the_policy_trains_on(irl_run, tmp_pat
         cfg.from_dict(cfg.apply_overrides({}, ["gcl.freeze_after=-5"]))
 
 
+def test_init_policy_starts_from_the_source_policy_and_keeps_its_scaling(irl_run, tmp_path):
+    """reward.init_policy: the IRL policy of seed 1 and its observation scaling start the run, and
+    the scaling is not refitted when replay fills (the policy learned with it)."""
+    _, run_dir, _ = irl_run
+    base = [o for o in TINY_IRL if not o.startswith("gcl.")] + ["train.total_steps=80", "train.checkpoint_every=80"]
+    config = cfg.from_dict(cfg.apply_overrides({}, [*base, f"reward.from={run_dir}", "reward.seed=1",
+                                                    "reward.init_policy=true"]))
+    export = checkpoint.load_export(run_dir)
+    source = jax.tree_util.tree_map(lambda x: np.asarray(x)[1], export["policy_params"])
+    start = train.make_train(config).init(jax.random.PRNGKey(3))
+    for a, b in zip(jax.tree_util.tree_leaves(start.policy_params), jax.tree_util.tree_leaves(source)):
+        np.testing.assert_array_equal(np.asarray(a), b)
+    runner.run(config, str(tmp_path / "run"), num_seeds=1, progress=False, echo=lambda *a: None)
+    _, state, _ = checkpoint.restore(str(tmp_path / "run"))
+    np.testing.assert_array_equal(np.asarray(state.scaler.mean[0]), export["scaler"]["mean"][1])
+    np.testing.assert_array_equal(np.asarray(state.scaler.std[0]), export["scaler"]["std"][1])
+    assert bool(state.scaler.fitted[0]) and int(state.env_steps[0]) == 80
+    moved = jax.tree_util.tree_leaves(jax.tree_util.tree_map(lambda a, b: not np.array_equal(np.asarray(a)[0], b),
+                                                             state.policy_params, source))
+    assert any(moved)  # and it learned on from there
+    with pytest.raises(cfg.ConfigError, match="reward.init_policy: the policy of .* other networks"):
+        train.make_train(cfg.from_dict(cfg.apply_overrides({}, [*base, f"reward.from={run_dir}",
+                                                                "reward.init_policy=true", "networks.policy_width=16"])))
+    with pytest.raises(cfg.ConfigError, match="reward.init_policy: needs reward.from"):
+        cfg.from_dict(cfg.apply_overrides({}, ["reward.init_policy=true"]))
+
+
 def test_negatives_and_the_reward_encoder_train_end_to_end(irl_run, tmp_path):
     """gcl.negatives (here the demonstrations again, standing in for another behaviour's episodes)
     get a controller of their own, cache rows and a logged return; the reward sees neighbours
