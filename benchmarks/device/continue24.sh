@@ -4,7 +4,9 @@
 # steps, evaluation 0.64-0.73) go on as forward RL against that reward, frozen
 # (`reward.init_policy`), one process per seed side by side on the card. Run from the repository
 # root on the device; returns when all end (TIME_LIMIT seconds of training, default 300), after
-# 10 policy-mean episodes each. Light directories come back as $OUT/c24_I.tar.
+# 10 policy-mean episodes each. Light directories come back as $OUT/c24_I.tar. START_SIZE sets
+# replay.start_size (the config's 131,072 steps before the first update; a started policy needs
+# fewer).
 #
 #   bash benchmarks/device/continue24.sh [IRL_RUN] [SEED_INDEX ...]     # default seeds: 0 1 2 3
 set -uo pipefail
@@ -16,7 +18,7 @@ for i in $seeds; do
   XLA_PYTHON_CLIENT_MEM_FRACTION=0.2 bash benchmarks/device/detached.sh start runs/c24_$i --config "$src/config.yaml" \
     --set gcl.enabled=false --set reward.from="$src" --set reward.seed=$i --set reward.init_policy=true \
     --set train.total_steps=2000000 --set train.checkpoint_every=50000000 --set train.keep_checkpoints=1 \
-    --time-limit "${TIME_LIMIT:-300}" | tail -n 1
+    ${START_SIZE:+--set replay.start_size=$START_SIZE} --time-limit "${TIME_LIMIT:-300}" | tail -n 1
 done
 for i in $seeds; do bash benchmarks/device/detached.sh watch runs/c24_$i 900 | tail -n 3; done
 for i in $seeds; do
