@@ -173,8 +173,14 @@ def load_export(run_dir: str, step: int | None = None) -> dict:
 
 def load_frozen_reward(run_dir: str, seed_index: int = 0, step: int | None = None, env=None):
     """The learned reward of seed `seed_index` of a run, as a `gcl.LearnedReward`."""
+    source, export = load_source(run_dir, seed_index, step, env)
+    return frozen_reward(source, export, seed_index)
+
+
+def load_source(run_dir: str, seed_index: int = 0, step: int | None = None, env=None):
+    """(config, light export) of a run that learned a reward, checked for `reward.from`: read once,
+    for the frozen reward and, with `reward.init_policy`, the starting policy."""
     from envs.schema import ConfigError
-    from imarl_jax import gcl, train
 
     config_path = os.path.join(run_dir, "config.yaml")
     if not os.path.exists(config_path):
@@ -189,24 +195,34 @@ def load_frozen_reward(run_dir: str, seed_index: int = 0, step: int | None = Non
     if env is not None and env.obs_dim != source.env.make().obs_dim:
         raise ConfigError(f"reward.from: {run_dir} learned a reward of {source.env.make().obs_dim}-dim observations, "
                           f"this environment has {env.obs_dim}")
-    pick = lambda x: jax.numpy.asarray(np.asarray(x)[seed_index])  # noqa: E731
-    return gcl.LearnedReward(params=jax.tree_util.tree_map(pick, export["reward_params"]),
-                              mean=pick(export["scaler"]["mean"]), std=pick(export["scaler"]["std"]),
+    return source, export
+
+
+def _seed_of(export: dict, tree_key: str, seed_index: int):
+    return jax.tree_util.tree_map(lambda x: jax.numpy.asarray(np.asarray(x)[seed_index]), export[tree_key])
+
+
+def frozen_reward(source, export: dict, seed_index: int):
+    """`gcl.LearnedReward` of seed `seed_index` from `load_source`'s config and export."""
+    from imarl_jax import gcl, train
+
+    scaler = _seed_of(export, "scaler", seed_index)
+    return gcl.LearnedReward(params=_seed_of(export, "reward_params", seed_index),
+                              mean=scaler["mean"], std=scaler["std"],
                               network=train.make_reward_network(source),
                               state_action=source.gcl.reward_input == "state_action")
 
 
-def load_initial_policy(run_dir: str, seed_index: int, network, obs_dim: int, step: int | None = None):
-    """(policy params, observation mean, std) of seed `seed_index` of a run, checked against the
-    `network` that will use them (reward.init_policy)."""
+def initial_policy(export: dict, seed_index: int, network, obs_dim: int, run_dir: str):
+    """(policy params, observation mean, std) of seed `seed_index` from `load_source`'s export,
+    checked against the `network` that will use them (reward.init_policy)."""
     from envs.schema import ConfigError
 
-    export = load_export(run_dir, step)  # load_frozen_reward has checked the run and the seed
-    pick = lambda x: jax.numpy.asarray(np.asarray(x)[seed_index])  # noqa: E731
-    params = jax.tree_util.tree_map(pick, export["policy_params"])
+    params = _seed_of(export, "policy_params", seed_index)
     expected = jax.eval_shape(network.init, jax.random.PRNGKey(0), jax.ShapeDtypeStruct((1, obs_dim), np.float32))
     shapes = lambda tree: {k: tuple(v.shape) for k, v in traverse_util.flatten_dict(tree, sep="/").items()}  # noqa: E731
     if shapes(params) != shapes(expected):
         raise ConfigError(f"reward.init_policy: the policy of {run_dir} has other networks than this config "
                           "(networks.* must match)")
-    return params, pick(export["scaler"]["mean"]), pick(export["scaler"]["std"])
+    scaler = _seed_of(export, "scaler", seed_index)
+    return params, scaler["mean"], scaler["std"]

@@ -578,9 +578,10 @@ def make_train(config: Config, load_data: bool = True) -> Trainer:
     if config.reward.from_run is not None and load_data:
         from imarl_jax import checkpoint
         r = config.reward
-        frozen = checkpoint.load_frozen_reward(r.from_run, r.seed, r.step, env=env)
+        source, export = checkpoint.load_source(r.from_run, r.seed, r.step, env=env)  # one read (a step restores)
+        frozen = checkpoint.frozen_reward(source, export, r.seed)
         if r.init_policy:
-            initial_params, mean, std = checkpoint.load_initial_policy(r.from_run, r.seed, network, env.obs_dim, r.step)
+            initial_params, mean, std = checkpoint.initial_policy(export, r.seed, network, env.obs_dim, r.from_run)
             initial_scaler = Scaler(mean=mean, std=std, fitted=jnp.bool_(True))
     return Trainer(config=config, env=env, network=network, policy=policy,
                    optimizer=vracer.make_optimizer(v), updates_per_iteration=updates, info_keys=info_keys,
