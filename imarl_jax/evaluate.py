@@ -5,6 +5,10 @@
 
 Prints one JSON object (one per seed with --all-seeds): mean and spread of the environment return
 over K episodes and, on the swarm, the time-averaged rotation and polarization of each episode.
+A policy trained on a learned reward (an IRL run's own, per seed, or a frozen `reward.from`) also
+gets its return under that reward (`learned_return_mean`, per agent-trajectory, as
+`imarl_jax.reward` reports it): it ranks policies by what they were trained to earn, without the
+environment's reward, e.g. a continued IRL policy against a fresh one on the same frozen reward.
 Reads the run's light export (`export.npz`), so a run trained on a GPU is evaluated anywhere;
 `--step N` evaluates the kept checkpoint of step N instead (the full state, restored).
 With `--gymnasium ID` the episodes run in Gymnasium's own CPU environment instead of MJX (the
@@ -39,11 +43,12 @@ def rollout_policy(trainer, params, scaler, key: jax.Array, num_episodes: int, r
 
 
 def make_rollout(trainer, num_episodes: int, record: bool = False, sample: bool = False):
-    """The pure `rollout(params, scaler, key)` behind `rollout_policy`: vmap it over stacked params
-    and scalers to roll out several seeds in one program."""
+    """The pure `rollout(params, scaler, key, learned=None)` behind `rollout_policy`: vmap it over
+    stacked params and scalers to roll out several seeds in one program. With a `gcl.LearnedReward`
+    the steps also carry its per-agent `learned_reward`."""
     env = trainer.env
 
-    def rollout(params, scaler, key):
+    def rollout(params, scaler, key, learned=None):
         def episode(k):
             k_reset, k_run = jax.random.split(k)
             state, obs = env.reset(k_reset)
@@ -54,6 +59,8 @@ def make_rollout(trainer, num_episodes: int, record: bool = False, sample: bool 
                 new, new_obs, reward, terminated, truncated, info = env.step(state, action, kk)
                 out = {"reward": reward, "done": jnp.any(terminated | truncated), **info,
                        **_action_diagnostics(trainer, action, std)}
+                if learned is not None:
+                    out["learned_reward"] = learned(obs, action)  # raw observations, as it was learned on
                 if record:
                     out.update(obs=obs, action=action, positions=getattr(state, "positions", obs),
                                headings=getattr(state, "headings", obs))
@@ -103,6 +110,11 @@ def summarise(traj: dict) -> dict:
             per_episode = (np.asarray(traj[key]) * alive).sum(axis=1) / alive.sum(axis=1)
             out[key] = per_episode.tolist()
             out[f"{key}_mean"] = float(per_episode.mean())
+    if "learned_reward" in traj:  # [K, T, N]: the per-agent return, averaged over agents
+        learned = (np.asarray(traj["learned_reward"]) * alive[..., None]).sum(axis=1).mean(axis=-1)
+        out["learned_return_mean"] = float(learned.mean())
+        out["learned_return_std"] = float(learned.std())
+        out["learned_returns"] = learned.tolist()
     return out
 
 
@@ -140,6 +152,29 @@ def load_policies(run_dir: str, seed_indices: Sequence[int], step: int | None = 
     return trainer, params, scaler, seeds, export
 
 
+def learned_reward_of(run_dir: str, trainer, export: dict, seed_indices: Sequence[int]):
+    """(reward, per_seed): the learned reward the run's policies trained on. An IRL run's own
+    (stacked like `load_policies`' params, per_seed True) or its frozen `reward.from` (one for
+    every seed); (None, False) for a run on the environment's reward, or when the `reward.from`
+    run is not on this machine (a note on stderr)."""
+    import sys
+
+    from imarl_jax import checkpoint
+
+    config = trainer.config
+    if config.gcl.enabled:
+        models = [checkpoint.frozen_reward(config, export, i) for i in seed_indices]
+        return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *models), True
+    r = config.reward
+    if r.from_run is None:
+        return None, False
+    if not os.path.exists(os.path.join(r.from_run, "config.yaml")):
+        print(f"evaluate: {run_dir} trained on the reward of {r.from_run}, which is not here: "
+              "no learned_return", file=sys.stderr)
+        return None, False
+    return checkpoint.load_frozen_reward(r.from_run, r.seed, r.step, env=trainer.env), False
+
+
 def batch_label(run_dir: str, index: int) -> dict:
     """{"point": p, "grid": {key: value}} of batch element `index` of a sweep's run directory (its
     batch axis is grid point x seed, point-major, as `grid.json` records); {} for a plain run."""
@@ -163,8 +198,9 @@ def evaluate_seeds(run_dir: str, seed_indices: Sequence[int], episodes: int = 10
     sees the same episode keys, as separate calls would): one compile instead of one per seed,
     which dominated evaluation on a GPU (session 22: 50 fish took longer than training)."""
     trainer, params, scaler, seeds, export = load_policies(run_dir, seed_indices, step, env_overrides=env_overrides)
-    rollout = make_rollout(trainer, episodes, sample=sample)
-    trajs = jax.device_get(jax.jit(jax.vmap(rollout, in_axes=(0, 0, None)))(params, scaler, jax.random.PRNGKey(key)))
+    reward, per_seed = learned_reward_of(run_dir, trainer, export, seed_indices)
+    rollout = jax.vmap(make_rollout(trainer, episodes, sample=sample), in_axes=(0, 0, None, 0 if per_seed else None))
+    trajs = jax.device_get(jax.jit(rollout)(params, scaler, jax.random.PRNGKey(key), reward))
     reports = []
     for j, i in enumerate(seed_indices):
         out = {"run": run_dir, "seed": seeds[i], **batch_label(run_dir, i),

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import envs
-from imarl_jax import checkpoint, config as cfg, demos as demos_lib, gcl, reward as reward_lib, runner, train
+from imarl_jax import checkpoint, config as cfg, demos as demos_lib, evaluate, gcl, reward as reward_lib, runner, train
 
 TINY_IRL = ["env.num_fish=4", "env.num_neighbours=2", "env.episode_length=10", "train.num_envs=2",
             "train.total_steps=240", "train.log_every=40", "train.checkpoint_every=120", "train.progress=false",
@@ -129,6 +129,29 @@ def test_frozen_reward_transfer_trains_on_the_learned_reward(irl_run, tmp_path):
     np.testing.assert_allclose(s.replay.reward, model(raw, s.replay.action), rtol=1e-4, atol=1e-5)
     # The config names the source and the transfer reads what it trained on from the export.
     assert transfer.reward.from_run == run_dir
+    # Its evaluation scores the rollouts under that frozen reward (seed 1's), as a brute force does.
+    report = evaluate.evaluate_run(str(tmp_path / "transfer"), episodes=2)
+    trainer, params, scaler, _, _ = evaluate.load_policy(str(tmp_path / "transfer"))
+    traj = evaluate.rollout_policy(trainer, params, scaler, jax.random.PRNGKey(12345), 2, record=True)
+    expected = np.asarray(model.returns(traj["obs"], traj["action"])).mean(axis=-1)
+    np.testing.assert_allclose(report["learned_returns"], expected, rtol=1e-5, atol=1e-5)
+
+
+def test_evaluate_scores_an_irl_policy_under_its_own_seed_reward(irl_run, capsys):
+    """`learned_return_mean`: each seed's rollouts under that seed's learned reward (not another
+    seed's), equal to the reward CLI's per-agent return of the same episodes."""
+    _, run_dir, _ = irl_run
+    both = evaluate.evaluate_seeds(run_dir, [1, 0], episodes=2)
+    for report, i in zip(both, [1, 0]):
+        trainer, params, scaler, _, _ = evaluate.load_policy(run_dir, i)
+        traj = evaluate.rollout_policy(trainer, params, scaler, jax.random.PRNGKey(12345), 2, record=True)
+        model = reward_lib.load(run_dir, seed=i)
+        expected = np.asarray(model.returns(traj["obs"], traj["action"])).mean(axis=-1)
+        np.testing.assert_allclose(report["learned_returns"], expected, rtol=1e-5, atol=1e-5)
+        assert report["learned_return_mean"] == pytest.approx(float(expected.mean()), rel=1e-5, abs=1e-5)
+    other = reward_lib.load(run_dir, seed=0)
+    traj = evaluate.rollout_policy(*evaluate.load_policy(run_dir, 1)[:3], jax.random.PRNGKey(12345), 2, record=True)
+    assert not np.allclose(both[0]["learned_returns"], np.asarray(other.returns(traj["obs"], traj["action"])).mean(-1))
 
 
 def test_freeze_after_stops_the_reward_and_the_policy_trains_on(irl_run, tmp_path):

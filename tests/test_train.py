@@ -269,6 +269,7 @@ def test_resume_continues_exactly_and_evaluate(tmp_path, capsys):
     assert rows[0]["mean_at_bound"] == 0.0 and rows[0]["policy_std"] == pytest.approx(0.5, rel=0.05)  # initial_std
     assert os.path.exists(tmp_path / "full" / "summary.json") and os.path.exists(tmp_path / "full" / "config.yaml")
     report = evaluate.evaluate_run(str(tmp_path / "full"), seed_index=1, episodes=3)
+    assert "learned_return_mean" not in report  # trained on the environment's reward
     assert report["seed"] == 1 and report["episodes"] == 3 and len(report["rotation"]) == 3
     assert np.isfinite(report["return_mean"]) and report["policy"] == "mean"
     sampled = evaluate.evaluate_run(str(tmp_path / "full"), seed_index=1, episodes=3, sample=True)

@@ -23,6 +23,6 @@ done
 for i in $seeds; do bash benchmarks/device/detached.sh watch runs/c24_$i 900 | tail -n 3; done
 for i in $seeds; do
   python -m imarl_jax.evaluate --run runs/c24_$i --episodes 10 > runs/c24_$i/evaluation.jsonl &&
-    python3 -c "import json, sys; r = json.load(open(sys.argv[1])); print('c24_$i', r['env_steps'], round(r['rotation_mean'], 3), round(r['polarization_mean'], 2), round(r['school_radius_mean'], 2))" runs/c24_$i/evaluation.jsonl
+    python3 -c "import json, sys; r = json.load(open(sys.argv[1])); print('c24_$i', r['env_steps'], round(r['rotation_mean'], 3), round(r['polarization_mean'], 2), round(r['school_radius_mean'], 2), round(r['learned_return_mean'], 2))" runs/c24_$i/evaluation.jsonl
   [ -n "${OUT:-}" ] && tar cf "$OUT/c24_$i.tar" --exclude=checkpoints -C runs/c24_$i .
 done

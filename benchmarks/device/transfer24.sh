@@ -31,7 +31,7 @@ case $verb in
     for f in 25 50; do
       if [ -f runs/t$f/export.npz ] && ! kill -0 "$(cat runs/t$f.pid 2>/dev/null)" 2>/dev/null; then
         python -m imarl_jax.evaluate --run runs/t$f --all-seeds --episodes 10 > runs/t$f/evaluation.jsonl &&
-          python3 -c "import json, sys; [print('t$f', r['seed'], round(r['rotation_mean'], 3), round(r['polarization_mean'], 2), round(r['school_radius_mean'], 2)) for r in map(json.loads, open(sys.argv[1]))]" runs/t$f/evaluation.jsonl
+          python3 -c "import json, sys; [print('t$f', r['seed'], round(r['rotation_mean'], 3), round(r['polarization_mean'], 2), round(r['school_radius_mean'], 2), round(r['learned_return_mean'], 2)) for r in map(json.loads, open(sys.argv[1]))]" runs/t$f/evaluation.jsonl
         [ -n "${OUT:-}" ] && tar cf "$OUT/t$f.tar" --exclude=checkpoints -C runs/t$f .
       fi
     done ;;
