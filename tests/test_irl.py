@@ -117,7 +117,7 @@ def test_reward_cli_reports_returns(irl_run, capsys, tmp_path):
     assert exit_info.value.code == 2 and "--out" in capsys.readouterr().err
 
 
-def test_frozen_reward_transfer_trains_on_the_learned_reward(irl_run, tmp_path):
+def test_frozen_reward_transfer_trains_on_the_learned_reward(irl_run, tmp_path, capsys):
     config, run_dir, _ = irl_run
     base = [o for o in TINY_IRL if not o.startswith("gcl.")] + ["train.total_steps=80", "train.checkpoint_every=80"]
     transfer = cfg.from_dict(cfg.apply_overrides({}, [*base, f"reward.from={run_dir}", "reward.seed=1"]))
@@ -135,6 +135,15 @@ def test_frozen_reward_transfer_trains_on_the_learned_reward(irl_run, tmp_path):
     traj = evaluate.rollout_policy(trainer, params, scaler, jax.random.PRNGKey(12345), 2, record=True)
     expected = np.asarray(model.returns(traj["obs"], traj["action"])).mean(axis=-1)
     np.testing.assert_allclose(report["learned_returns"], expected, rtol=1e-5, atol=1e-5)
+    # A copy whose reward source is not on this machine still evaluates, without the learned return.
+    import shutil
+    moved = tmp_path / "moved"
+    shutil.copytree(tmp_path / "transfer", moved, ignore=shutil.ignore_patterns("checkpoints"))
+    text = (moved / "config.yaml").read_text()
+    (moved / "config.yaml").write_text(text.replace(f"from: {run_dir}", f"from: {tmp_path / 'gone'}"))
+    again = evaluate.evaluate_run(str(moved), episodes=2)
+    assert "learned_return_mean" not in again and again["returns"] == report["returns"]
+    assert "not here" in capsys.readouterr().err
 
 
 def test_evaluate_scores_an_irl_policy_under_its_own_seed_reward(irl_run, capsys):
