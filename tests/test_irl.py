@@ -2,6 +2,7 @@
 
 import json
 import os
+import shutil
 
 import jax
 import jax.numpy as jnp
@@ -136,7 +137,6 @@ def test_frozen_reward_transfer_trains_on_the_learned_reward(irl_run, tmp_path, 
     expected = np.asarray(model.returns(traj["obs"], traj["action"])).mean(axis=-1)
     np.testing.assert_allclose(report["learned_returns"], expected, rtol=1e-5, atol=1e-5)
     # A copy whose reward source is not on this machine still evaluates, without the learned return.
-    import shutil
     moved = tmp_path / "moved"
     shutil.copytree(tmp_path / "transfer", moved, ignore=shutil.ignore_patterns("checkpoints"))
     text = (moved / "config.yaml").read_text()
