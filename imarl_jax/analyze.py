@@ -156,6 +156,13 @@ def analyze(run_dir: str, seed: int = 0, out: str | None = None, episodes: int =
             continue
         curves = {name(s, b): episode_series(rows, s, key, b.get("point")) for _, s, b in elements}
         save(f"training_{key}", plots.training_curves(curves, label, f"Training episodes: {label}"))
+    learned_rows = {name(s, b): [r for r in rows if r["seed"] == s and r.get("point") == b.get("point")
+                                 and r.get("learned_return") is not None] for _, s, b in elements}
+    if any(learned_rows.values()):  # trained on a learned reward (IRL or transfer)
+        curves = {k: (np.asarray([r["env_steps"] for r in v]), np.asarray([r["learned_return"] for r in v]))
+                  for k, v in learned_rows.items()}
+        save("training_learned_return", plots.interval_curves(
+            curves, "learned-reward return per agent", "Training episodes under the reward they learned from"))
     if config.gcl.enabled:
         curves = {}
         for _, s, b in elements:

@@ -101,6 +101,11 @@ def restore_tree(path: str, shapes):
     return jax.tree_util.tree_map(lambda x, s: jax.numpy.zeros(s.shape, s.dtype) if s.size == 0 else x, tree, shapes)
 
 
+# Running sums added to the state after checkpoints were written: such a checkpoint restores
+# them as zeros (only the episodes in flight at the checkpoint lose their part; nothing learned).
+_NEWER_SUMS = {"learned", "learned_returns"}
+
+
 def _restore_by_path(path: str, shapes, error: Exception):
     raw = ocp.StandardCheckpointer().restore(path)
     device = jax.devices()[0]
@@ -116,6 +121,8 @@ def _restore_by_path(path: str, shapes, error: Exception):
             else:
                 node = None
             if node is None:
+                if key_path and getattr(key_path[-1], "name", None) in _NEWER_SUMS:
+                    return jax.device_put(np.zeros(shape.shape, shape.dtype), device)
                 raise error
         if tuple(np.shape(node)) != tuple(shape.shape if shape.size else (1,)):
             raise error

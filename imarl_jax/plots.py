@@ -50,6 +50,20 @@ def training_curves(curves: Mapping[str, tuple[np.ndarray, np.ndarray]], ylabel:
     return fig
 
 
+def interval_curves(curves: Mapping[str, tuple[np.ndarray, np.ndarray]], ylabel: str, title: str):
+    """One line per label of a metric logged once per interval (label -> steps, values)."""
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    for label, (steps, values) in curves.items():
+        ax.plot(steps, values, marker=".", label=label)
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title, fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
 def demo_vs_background(curves: Mapping[str, tuple[np.ndarray, ...]]):
     """Learned-reward return per agent-trajectory of demonstration and background minibatches
     (and of the negatives, a fourth array, where the run has them), against environment steps

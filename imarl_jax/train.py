@@ -55,6 +55,7 @@ class EpisodeTracker:
     returns: jax.Array   # [E] environment return, averaged over agents
     length: jax.Array    # [E] int32
     info: dict           # name -> [E] running sums of per-step scalars (rotation, polarization)
+    learned: jax.Array | None = None  # [E] the learned reward replay stores, averaged over agents
 
 
 @struct.dataclass
@@ -70,6 +71,7 @@ class MetricSums:
     reward_updates: jax.Array
     episode_log: jax.Array    # [EPISODE_LOG, 2 + info]: end step, return, info time averages
     episode_log_count: jax.Array
+    learned_returns: jax.Array | None = None  # sum over finished episodes of their learned return
 
 
 EPISODE_LOG = 256  # finished episodes recorded one by one per log interval (the means use all)
@@ -124,6 +126,11 @@ class Trainer:
         return self.config.gcl.enabled
 
     @property
+    def uses_learned_reward(self) -> bool:
+        """The policy learns from a learned reward (GCL's, or a frozen one), not the environment's."""
+        return self.learns_reward or self.config.reward.from_run is not None
+
+    @property
     def negative_batch(self) -> int:
         """M3: negatives per reward update (0: none configured)."""
         return self.config.gcl.negative_batch if self.config.gcl.negatives else 0
@@ -163,7 +170,8 @@ class Trainer:
             policy_params=params, policy_opt=self.optimizer.init(params), replay=mem,
             env_state=env_state, obs=obs,
             episodes=EpisodeTracker(returns=zeros_e, length=jnp.zeros((e,), jnp.int32),
-                                    info={k: zeros_e for k in self.info_keys}),
+                                    info={k: zeros_e for k in self.info_keys},
+                                    learned=zeros_e if self.uses_learned_reward else None),
             refer=vracer.ReferState.init(hp.vracer),
             scaler=scaler, key=key, env_steps=jnp.int32(0), metrics=self._zero_metrics(), gcl=gcl_state)
 
@@ -186,7 +194,8 @@ class Trainer:
         return MetricSums(episodes=z, returns=z, length=z, info={k: z for k in self.info_keys}, loss=z, updates=z,
                           reward={k: z for k in self.reward_stats}, reward_updates=z,
                           episode_log=jnp.full((EPISODE_LOG, 2 + len(self.info_keys)), jnp.nan, jnp.float32),
-                          episode_log_count=jnp.int32(0))
+                          episode_log_count=jnp.int32(0),
+                          learned_returns=z if self.uses_learned_reward else None)
 
     # -- rewards: the environment's, a learned one (GCL) or a frozen learned one
     def _reward_input_dim(self) -> int:
@@ -302,7 +311,8 @@ class Trainer:
         stored_reward = self._replay_reward(state, scaled, action, reward)
         mem = replay.insert(state.replay, scaled, action, mean, std, stored_reward, value, terminated, truncated,
                             next_scaled, final_value, row=step % state.replay.rows)  # == cursor, unbatched
-        tracker, metrics = self._track(state.episodes, state.metrics, reward, info, done, state.env_steps + e)
+        tracker, metrics = self._track(state.episodes, state.metrics, reward, info, done, state.env_steps + e,
+                                       learned_reward=stored_reward)
         state = state.replace(replay=mem, env_state=env_state, obs=obs, episodes=tracker, metrics=metrics,
                               key=key, env_steps=state.env_steps + e)
         if not learning:
@@ -357,7 +367,8 @@ class Trainer:
         mem = replay.refresh_final_values(state.replay, self._value_fn(state.policy_params))
         return state.replace(replay=replay.refresh_vtbc(mem, hp.vracer.gamma))
 
-    def _track(self, tracker: EpisodeTracker, metrics: MetricSums, reward, info, done, env_steps):
+    def _track(self, tracker: EpisodeTracker, metrics: MetricSums, reward, info, done, env_steps,
+               learned_reward=None):
         returns = tracker.returns + jnp.mean(reward, axis=-1)
         length = tracker.length + 1
         sums = {k: tracker.info[k] + info[k] for k in self.info_keys}
@@ -374,8 +385,14 @@ class Trainer:
             length=metrics.length + jnp.sum(finished * length),
             info={k: metrics.info[k] + jnp.sum(finished * sums[k] / length) for k in self.info_keys})
         keep = 1.0 - finished
+        learned = None
+        if tracker.learned is not None:
+            # The policy's own objective (undiscounted): does it gain on the reward it learns from?
+            learned = tracker.learned + jnp.mean(learned_reward, axis=-1)
+            metrics = metrics.replace(learned_returns=metrics.learned_returns + jnp.sum(finished * learned))
+            learned = learned * keep
         tracker = EpisodeTracker(returns=returns * keep, length=jnp.where(done, 0, length),
-                                 info={k: sums[k] * keep for k in self.info_keys})
+                                 info={k: sums[k] * keep for k in self.info_keys}, learned=learned)
         return tracker, metrics
 
     def _value_fn(self, params):
@@ -539,6 +556,8 @@ class Trainer:
                "loss": jnp.where(m.updates > 0, m.loss / jnp.maximum(m.updates, 1), jnp.nan),
                "replay_size": state.replay.size * self.config.train.num_envs}
         out.update({k: per_episode(v) for k, v in m.info.items()})
+        if m.learned_returns is not None:
+            out["learned_return"] = per_episode(m.learned_returns)
         out.update(self._acting_saturation(state.replay))
         out["episode_log"] = m.episode_log
         if state.gcl is not None:
@@ -699,7 +718,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         print(f"error: {err}", file=sys.stderr)
         raise SystemExit(1) from None
     last = summary["final"]
-    fields = ["episode_return", "rotation", "demo_return", "background_return"]
+    fields = ["episode_return", "rotation", "learned_return", "demo_return", "background_return"]
     reached = {k: [r.get(k) for r in last] for k in fields if last and k in last[0]}
     state_word = ("finished" if summary["finished"] else
                   f"stopped by {summary['stopped_by'] or 'the time limit'} (continue with --resume {out})")

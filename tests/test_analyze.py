@@ -27,6 +27,7 @@ def test_every_figure_draws_labelled_axes(tmp_path):
     figures = [
         plots.training_curves({"seed 0": (steps, rng.normal(size=40))}, "return", "t", reference=1.0, reference_label="x"),
         plots.demo_vs_background({"seed 0": (steps, steps * 0.1, steps * 0.05)}),
+        plots.interval_curves({"seed 0": (steps, steps * 0.2), "seed 1": (steps, -steps)}, "learned return", "t"),
         plots.demo_vs_background({"seed 0": (steps, steps * 0.1, steps * 0.05, steps * 0.07)}),
         plots.order_parameters([("a", r, p), ("b", p, r)]),
         plots.trajectory_projections([("a", pos)]),
@@ -38,7 +39,7 @@ def test_every_figure_draws_labelled_axes(tmp_path):
                          evaluations={"policy mean, MJX": (steps[::10], np.ones(4), np.ones(4))}),
     ]
     assert "policy mean, MJX" in [t.get_text() for t in figures[-1].axes[0].get_legend().get_texts()]
-    assert "seed 0 negatives" in [t.get_text() for t in figures[2].axes[0].get_legend().get_texts()]
+    assert "seed 0 negatives" in [t.get_text() for t in figures[3].axes[0].get_legend().get_texts()]
     for i, fig in enumerate(figures):
         for ax in fig.axes:
             # A twin axis (validation's learned-reward scale) shares the x axis it does not draw.

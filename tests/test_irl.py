@@ -35,7 +35,8 @@ def test_irl_run_logs_reward_metrics_and_exports(irl_run):
     last = [r for r in rows if r["env_steps"] == 240]
     assert len(last) == 2
     for r in last:
-        for key in ("demo_return", "background_return", "log_z", "ess", "reward_updates", "episode_return"):
+        for key in ("demo_return", "background_return", "log_z", "ess", "reward_updates", "episode_return",
+                    "learned_return"):
             assert r[key] is not None and np.isfinite(r[key]), key
         assert r["reward_updates"] == 100  # after every learning iteration, 20 (learning_starts) to 119
         assert 1.0 <= r["ess"] <= 8.0
@@ -128,6 +129,14 @@ def test_frozen_reward_transfer_trains_on_the_learned_reward(irl_run, tmp_path, 
     model = reward_lib.load(run_dir, seed=1)
     raw = s.replay.obs * s.scaler.std + s.scaler.mean
     np.testing.assert_allclose(s.replay.reward, model(raw, s.replay.action), rtol=1e-4, atol=1e-5)
+    # Training logs the policy's return under that reward: per interval (40 steps = 20 iterations,
+    # 2 episodes of 10 per environment), the mean over episodes of the agent-averaged sum of what
+    # replay holds (all 40 iterations; a frozen reward is never refreshed).
+    rows = [json.loads(line) for line in open(tmp_path / "transfer" / "metrics.jsonl")]
+    per_episode = np.asarray(s.replay.reward, np.float64).reshape(4, 10, 2, -1).sum(axis=1).mean(axis=-1)
+    assert [r["env_steps"] for r in rows] == [40, 80]
+    for r, episodes in zip(rows, (per_episode[:2], per_episode[2:])):
+        assert r["learned_return"] == pytest.approx(float(episodes.mean()), rel=1e-5, abs=1e-5)
     # The config names the source and the transfer reads what it trained on from the export.
     assert transfer.reward.from_run == run_dir
     # Its evaluation scores the rollouts under that frozen reward (seed 1's), as a brute force does.
@@ -278,7 +287,7 @@ def test_analyze_cli_writes_the_report(irl_run, tmp_path, capsys):
     _, run_dir, _ = irl_run
     analyze.main(["--run", run_dir, "--seed", "1", "--out", str(tmp_path / "report"), "--no-animation"])
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    for name in ("training_return", "training_rotation", "demo_vs_background", "order_parameters", "trajectories",
+    for name in ("training_return", "training_rotation", "training_learned_return", "demo_vs_background", "order_parameters", "trajectories",
                  "final_configuration", "reward_sensitivity", "reward_per_fish"):
         assert name in out["figures"]
         assert os.path.getsize(tmp_path / "report" / f"{name}.png") > 1000

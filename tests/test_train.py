@@ -265,7 +265,7 @@ def test_resume_continues_exactly_and_evaluate(tmp_path, capsys):
     required = {"seed", "env_steps", "policy_updates", "episode_return", "beta", "off_policy_fraction",
                 "learning_rate", "wall_time", "rotation", "polarization", "school_radius", "nearest_distance",
                 "mean_at_bound", "policy_std"}
-    assert required <= set(rows[0])
+    assert required <= set(rows[0]) and "learned_return" not in rows[0]  # the environment's reward
     assert rows[0]["mean_at_bound"] == 0.0 and rows[0]["policy_std"] == pytest.approx(0.5, rel=0.05)  # initial_std
     assert os.path.exists(tmp_path / "full" / "summary.json") and os.path.exists(tmp_path / "full" / "config.yaml")
     report = evaluate.evaluate_run(str(tmp_path / "full"), seed_index=1, episodes=3)
@@ -332,6 +332,36 @@ def test_a_checkpoint_from_before_an_optional_state_field_restores(tmp_path):
     with pytest.raises(ValueError):
         checkpoint.restore_tree(str(tmp_path / "checkpoints" / "5"),
                                 jax.eval_shape(lambda: After(Inner(w=jnp.zeros((3, 3))), old.count, Inner(jnp.zeros(2)))))
+
+
+def test_a_checkpoint_from_before_the_learned_return_sums_restores_them_as_zeros(tmp_path):
+    """A transfer or IRL checkpoint written before `EpisodeTracker.learned` and
+    `MetricSums.learned_returns` existed resumes with those running sums at zero; any other missing
+    leaf still fails."""
+    from flax import struct
+
+    @struct.dataclass
+    class Before:
+        returns: jax.Array
+
+    @struct.dataclass
+    class After:
+        returns: jax.Array
+        learned: jax.Array | None = None
+
+    @struct.dataclass
+    class Renamed:
+        returns: jax.Array
+        other: jax.Array | None = None
+
+    old = Before(returns=jnp.arange(3.0))
+    checkpoint.save(str(tmp_path), old, step=2)
+    path = str(tmp_path / "checkpoints" / "2")
+    back = checkpoint.restore_tree(path, jax.eval_shape(lambda: After(old.returns, jnp.ones(3))))
+    np.testing.assert_array_equal(back.returns, old.returns)
+    np.testing.assert_array_equal(back.learned, np.zeros(3, np.float32))
+    with pytest.raises(ValueError):
+        checkpoint.restore_tree(path, jax.eval_shape(lambda: Renamed(old.returns, jnp.ones(3))))
 
 
 def test_nan_stops_with_intact_checkpoint(tmp_path):
