@@ -332,3 +332,45 @@ def test_program_allocates_nothing_replay_sized_beyond_the_state(tmp_path):
     memory = train.make_advance(trainer, n).lower(state, hp, jnp.int32(0), demos).compile().memory_analysis()
     obs_bytes = state.replay.obs.size * state.replay.obs.dtype.itemsize
     assert memory.temp_size_in_bytes < 0.5 * obs_bytes, (memory.temp_size_in_bytes, obs_bytes)
+
+
+def test_selection_scores_every_policy_under_every_seed_reward_and_picks_per_reward(irl_run, tmp_path, capsys):
+    """`imarl_jax.selection`: each candidate's episodes scored under each juror's reward equal a
+    brute force (recorded rollout + `imarl_jax.reward`), the jury score is the float64 mean of the
+    per-juror z-scores, and candidates on the same reward (an IRL seed and a transfer of it) form
+    one group whatever run directory they sit in."""
+    from imarl_jax import selection
+    config, run_dir, _ = irl_run
+    base = [o for o in TINY_IRL if not o.startswith("gcl.")] + ["train.total_steps=80", "train.checkpoint_every=80"]
+    transfer = cfg.from_dict(cfg.apply_overrides({}, [*base, f"reward.from={run_dir}", "reward.seed=1"]))
+    runner.run(transfer, str(tmp_path / "transfer"), num_seeds=1, progress=False, echo=lambda *a: None)
+    reports, picks = selection.select([run_dir, run_dir], [run_dir, str(tmp_path / "transfer")], episodes=2)
+    jurors = [f"{run_dir}#0", f"{run_dir}#1"]  # the run named twice sits once
+    assert [(r["run"], r["seed"]) for r in reports] == [(run_dir, 0), (run_dir, 1), (str(tmp_path / "transfer"), 0)]
+    assert [r["trained_on"] for r in reports] == [jurors[0], jurors[1], jurors[1]]
+    demos = demos_lib.load(config.gcl.demos)
+    returns, demo_returns = np.zeros((2, 3)), np.zeros(2)
+    for k in range(2):
+        model = reward_lib.load(run_dir, seed=k)
+        demo_returns[k] = np.asarray(model.returns(demos.obs, demos.actions, demos.lengths), np.float64).mean()
+        for c, (run, i) in enumerate([(run_dir, 0), (run_dir, 1), (str(tmp_path / "transfer"), 0)]):
+            trainer, params, scaler, _, _ = evaluate.load_policy(run, i)
+            traj = evaluate.rollout_policy(trainer, params, scaler, jax.random.PRNGKey(12345), 2, record=True)
+            returns[k, c] = np.asarray(model.returns(traj["obs"], traj["action"]), np.float64).mean()
+            assert reports[c]["learned_returns"][jurors[k]] == pytest.approx(returns[k, c], rel=1e-5, abs=1e-5)
+    z = (returns - demo_returns[:, None]) / returns.std(axis=1, keepdims=True)
+    np.testing.assert_allclose([r["jury_score"] for r in reports], z.mean(axis=0), rtol=1e-4, atol=1e-5)
+    assert [p["group"] for p in picks] == jurors and [p["candidates"] for p in picks] == [1, 2]
+    best = max(reports[1:], key=lambda r: r["jury_score"])
+    assert picks[1]["pick"] == {"run": best["run"], "seed": best["seed"]}
+    # The CLI prints the same lines; a run that learned no reward cannot judge.
+    selection.main(["--rewards", run_dir, "--candidates", run_dir, "--episodes", "2"])
+    lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert len(lines) == 4 and lines[-1]["group"] == jurors[1]
+    with pytest.raises(cfg.ConfigError, match="--rewards: .*transfer did not learn a reward"):
+        selection.select([str(tmp_path / "transfer")], [run_dir], episodes=1)
+    with pytest.raises(cfg.ConfigError, match="at least two policies"):
+        selection.select([run_dir], [str(tmp_path / "transfer")], episodes=1)
+    with pytest.raises(SystemExit) as stop:
+        selection.main(["--rewards", str(tmp_path / "nowhere"), "--candidates", run_dir])
+    assert stop.value.code == 2 and "nowhere: not a run directory" in capsys.readouterr().err

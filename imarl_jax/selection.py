@@ -1,0 +1,167 @@
+"""Choose among trained policies with learned rewards only: a jury of every IRL seed's reward.
+
+    python -m imarl_jax.selection --rewards runs/irl [runs/irl2 ...] --candidates runs/A runs/B ...
+                                  [--episodes K] [--key 12345]
+
+Every seed of every `--candidates` run is rolled out (policy mean, K episodes, the same episode
+keys for all) and its episodes are scored under every seed's learned reward of the `--rewards`
+runs (the jury; a reward present twice, e.g. an IRL run and its `gcl.freeze_after` continuation,
+sits once). Rewards differ in scale and offset, so each juror's scores become
+z = (R(policy) - R(demonstrations)) / (spread of R over the candidates), R being the return per
+agent-trajectory; a candidate's `jury_score` is its mean z. Candidates trained on the same learned
+reward (an IRL policy and the fresh or continued policies on its frozen reward, matched by the
+reward's parameters) form a group, and each group's pick is its highest `jury_score`.
+
+Why a jury and not each policy's own reward (`evaluate`'s `learned_return_mean`): one reward can
+score the demonstrations, a mill and a school alike (RESULTS, session 24: the testbed's seed 12),
+while the other seeds' rewards, learned from the same demonstrations, still tell them apart.
+Neither uses the environment's reward; `return_mean` (and rotation on the swarm) are printed for
+the reader, not used.
+
+Prints one JSON line per candidate, then one per group with its pick.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from imarl_jax.config import ConfigError, cli_main, load_config
+
+
+def reward_fingerprint(model) -> str:
+    """Identity of a learned reward: a hash of its parameters and observation scaling."""
+    h = hashlib.sha1()
+    for leaf in jax.tree_util.tree_leaves((model.params, model.mean, model.std)):
+        h.update(np.ascontiguousarray(np.asarray(leaf, np.float32)).tobytes())
+    return h.hexdigest()[:12]
+
+
+def load_jury(reward_runs: Sequence[str]) -> list[dict]:
+    """Every seed's learned reward of the runs, duplicates (same parameters) once, each with the
+    demonstrations its run learned from."""
+    from imarl_jax import checkpoint, demos as demos_lib
+
+    jury, seen = [], set()
+    for run in reward_runs:
+        try:
+            source, export = checkpoint.load_source(run)
+        except ConfigError as error:  # its messages name reward.from, the key of a transfer
+            raise ConfigError("--rewards: " + str(error).removeprefix("reward.from: ")) from None
+        if not os.path.exists(source.gcl.demos):
+            raise ConfigError(f"--rewards: {run} learned from {source.gcl.demos}, which is not here")
+        demos = demos_lib.load(source.gcl.demos)
+        for i, seed in enumerate(export["meta"]["seeds"]):
+            model = checkpoint.frozen_reward(source, export, i)
+            mark = reward_fingerprint(model)
+            if mark in seen:
+                continue
+            seen.add(mark)
+            jury.append({"run": run, "seed": seed, "model": model, "fingerprint": mark,
+                         "demo_return": agent_return(model, demos.obs, demos.actions, demos.lengths)})
+    return jury
+
+
+# One compile per reward network shape: the reward (a pytree) is an argument, not a constant.
+_mean_return = jax.jit(lambda model, obs, actions, lengths: jnp.mean(model.returns(obs, actions, lengths)))
+
+
+def agent_return(model, obs, actions, lengths=None) -> float:
+    """Mean over episodes and agents of the learned return of episodes [K, T, N, ...]."""
+    return float(_mean_return(model, jnp.asarray(obs), jnp.asarray(actions),
+                              None if lengths is None else jnp.asarray(lengths)))
+
+
+def candidate_episodes(run: str, episodes: int, key: int):
+    """(reports, recorded episodes, fingerprints of the reward each seed trained on) of every seed
+    of a run, rolled out in one vmapped program."""
+    from imarl_jax import checkpoint, evaluate
+
+    config = load_config(os.path.join(run, "config.yaml"))
+    indices = list(range(len(checkpoint.load_export(run)["meta"]["seeds"])))
+    trainer, params, scaler, seeds, export = evaluate.load_policies(run, indices)
+    reward, per_seed = evaluate.learned_reward_of(run, trainer, export, indices)
+    rollout = jax.vmap(evaluate.make_rollout(trainer, episodes, record=True), in_axes=(0, 0, None))
+    trajs = jax.device_get(jax.jit(rollout)(params, scaler, jax.random.PRNGKey(key)))
+    out = []
+    for j, i in enumerate(indices):
+        traj = jax.tree_util.tree_map(lambda x: x[j], trajs)
+        done = np.asarray(traj["done"])
+        alive = np.cumsum(done, axis=1) - done == 0
+        summary = evaluate.summarise(traj)
+        report = {"run": run, "seed": seeds[i], "env_steps": int(np.asarray(export["env_steps"])[i]),
+                  "return_mean": summary["return_mean"]}
+        if "rotation_mean" in summary:
+            report["rotation_mean"] = summary["rotation_mean"]
+        trained_on = None
+        if reward is not None:
+            model = jax.tree_util.tree_map(lambda x: x[j], reward) if per_seed else reward
+            trained_on = reward_fingerprint(model)
+        elif config.gcl.enabled or config.reward.from_run is not None:
+            trained_on = f"unavailable:{config.reward.from_run}"
+        out.append((report, traj["obs"], traj["action"], alive.sum(axis=1), trained_on))
+    return out
+
+
+def jury_scores(returns: np.ndarray, demo_returns: np.ndarray) -> np.ndarray:
+    """returns [jurors, candidates], demo_returns [jurors] -> each candidate's mean z over jurors."""
+    returns = np.asarray(returns, np.float64)
+    spread = returns.std(axis=1, keepdims=True)
+    spread = np.where(spread > 0, spread, 1.0)
+    return ((returns - np.asarray(demo_returns, np.float64)[:, None]) / spread).mean(axis=0)
+
+
+def select(reward_runs: Sequence[str], candidate_runs: Sequence[str], episodes: int = 10,
+           key: int = 12345) -> tuple[list[dict], list[dict]]:
+    """(one report per candidate policy, one pick per group of candidates on the same reward)."""
+    jury = load_jury(reward_runs)
+    candidates = [c for run in candidate_runs for c in candidate_episodes(run, episodes, key)]
+    if len(candidates) < 2:
+        raise ConfigError("--candidates: need at least two policies to choose between")
+    label = {m["fingerprint"]: f"{m['run']}#{m['seed']}" for m in jury}
+    returns = np.asarray([[agent_return(m["model"], obs, act, n) for (_, obs, act, n, _) in candidates]
+                          for m in jury])
+    scores = jury_scores(returns, [m["demo_return"] for m in jury])
+    reports = []
+    for c, (report, _, _, _, trained_on) in enumerate(candidates):
+        reports.append({**report, "trained_on": label.get(trained_on, trained_on), "jury_score": float(scores[c]),
+                        "learned_returns": {f"{m['run']}#{m['seed']}": float(returns[k, c]) for k, m in enumerate(jury)}})
+    groups: dict = {}
+    for report in reports:
+        groups.setdefault(report["trained_on"], []).append(report)
+    picks = []
+    for trained_on, members in groups.items():
+        best = max(members, key=lambda r: r["jury_score"])
+        picks.append({"group": trained_on, "candidates": len(members), "pick": {"run": best["run"], "seed": best["seed"]},
+                      "jury_score": best["jury_score"]})
+    return reports, picks
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m imarl_jax.selection", description=__doc__.split("\n")[0])
+    parser.add_argument("--rewards", required=True, nargs="+", help="runs whose every seed's learned reward judges")
+    parser.add_argument("--candidates", required=True, nargs="+", help="runs whose every seed's policy is judged")
+    parser.add_argument("--episodes", type=int, default=10)
+    parser.add_argument("--key", type=int, default=12345, help="random key of the rollouts (as evaluate's)")
+    args = parser.parse_args(argv)
+    if args.episodes < 1:
+        raise ConfigError(f"--episodes: must be at least 1, got {args.episodes}")
+    for run in [*args.rewards, *args.candidates]:
+        if not os.path.exists(os.path.join(run, "config.yaml")):
+            raise ConfigError(f"{run}: not a run directory (no config.yaml)")
+    reports, picks = select(args.rewards, args.candidates, args.episodes, args.key)
+    for line in [*reports, *picks]:
+        print(json.dumps(line), flush=True)
+
+
+main = cli_main(main)
+
+if __name__ == "__main__":
+    main()
