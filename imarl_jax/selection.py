@@ -24,6 +24,7 @@ Prints one JSON line per candidate, then one per group with its pick.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import hashlib
 import json
 import os
@@ -79,9 +80,18 @@ def agent_return(model, obs, actions, lengths=None) -> float:
                               None if lengths is None else jnp.asarray(lengths)))
 
 
-def candidate_episodes(run: str, episodes: int, key: int):
-    """(reports, recorded episodes, fingerprints of the reward each seed trained on) of every seed
-    of a run, rolled out in one vmapped program."""
+@dataclasses.dataclass(frozen=True)
+class Candidate:
+    """One seed's policy of a run, with its recorded episodes."""
+    report: dict          # run, seed, env_steps, and for the reader return_mean (rotation_mean)
+    obs: np.ndarray       # [K, T, N, D] raw observations
+    actions: np.ndarray   # [K, T, N, A]
+    lengths: np.ndarray   # [K] steps before the first termination
+    trained_on: str | None  # fingerprint of the learned reward it trained on (None: the environment's)
+
+
+def candidate_episodes(run: str, episodes: int, key: int) -> list[Candidate]:
+    """Every seed's policy of a run, rolled out in one vmapped program."""
     from imarl_jax import checkpoint, evaluate
 
     config = load_config(os.path.join(run, "config.yaml"))
@@ -106,7 +116,7 @@ def candidate_episodes(run: str, episodes: int, key: int):
             trained_on = reward_fingerprint(model)
         elif config.gcl.enabled or config.reward.from_run is not None:
             trained_on = f"unavailable:{config.reward.from_run}"
-        out.append((report, traj["obs"], traj["action"], alive.sum(axis=1), trained_on))
+        out.append(Candidate(report, traj["obs"], traj["action"], alive.sum(axis=1), trained_on))
     return out
 
 
@@ -126,12 +136,13 @@ def select(reward_runs: Sequence[str], candidate_runs: Sequence[str], episodes: 
     if len(candidates) < 2:
         raise ConfigError("--candidates: need at least two policies to choose between")
     label = {m["fingerprint"]: f"{m['run']}#{m['seed']}" for m in jury}
-    returns = np.asarray([[agent_return(m["model"], obs, act, n) for (_, obs, act, n, _) in candidates]
+    returns = np.asarray([[agent_return(m["model"], c.obs, c.actions, c.lengths) for c in candidates]
                           for m in jury])
     scores = jury_scores(returns, [m["demo_return"] for m in jury])
     reports = []
-    for c, (report, _, _, _, trained_on) in enumerate(candidates):
-        reports.append({**report, "trained_on": label.get(trained_on, trained_on), "jury_score": float(scores[c]),
+    for c, candidate in enumerate(candidates):
+        reports.append({**candidate.report, "trained_on": label.get(candidate.trained_on, candidate.trained_on),
+                        "jury_score": float(scores[c]),
                         "learned_returns": {f"{m['run']}#{m['seed']}": float(returns[k, c]) for k, m in enumerate(jury)}})
     groups: dict = {}
     for report in reports:
