@@ -309,8 +309,7 @@ def record_from_run(run_dir: str, out: str, episodes: int, seed_index: int = 0, 
     trainer, params, scaler, seeds, export = evaluate.load_policy(run_dir, seed_index, step)
     traj = jax.device_get(evaluate.rollout_policy(trainer, params, scaler, jax.random.PRNGKey(key), episodes,
                                                   record=True))
-    done = np.asarray(traj["done"])
-    alive = np.cumsum(done, axis=1) - done == 0               # steps up to and including the first done
+    alive = evaluate.alive_steps(traj["done"])
     lengths = alive.sum(axis=1).astype(np.int32)
     arrays = {"obs": np.asarray(traj["obs"], np.float32), "actions": np.asarray(traj["action"], np.float32),
               "rewards": np.where(alive[..., None], np.asarray(traj["reward"], np.float32), 0.0).astype(np.float32),

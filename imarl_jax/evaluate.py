@@ -96,11 +96,26 @@ def _action_diagnostics(trainer, action, std) -> dict:
 ACTION_DIAGNOSTICS = ("action_at_bound", "policy_std")
 
 
+def alive_steps(done) -> np.ndarray:
+    """[K, T] bool: the steps up to and including each episode's first done (the later ones of a
+    fixed-length rollout do not count)."""
+    done = np.asarray(done)
+    return np.cumsum(done, axis=1) - done == 0
+
+
+def seed_count(run_dir: str, step: int | None = None) -> int:
+    """Seeds of a run, from `seeds.json` (no restore of a full checkpoint just to count them)."""
+    from imarl_jax import checkpoint
+    seeds_file = os.path.join(run_dir, "seeds.json")
+    if os.path.exists(seeds_file):
+        with open(seeds_file) as f:
+            return len(json.load(f))
+    return len(checkpoint.load_export(run_dir, step)["meta"]["seeds"])
+
+
 def summarise(traj: dict) -> dict:
     reward = np.asarray(traj["reward"])                     # [K, T, N]
-    done = np.asarray(traj["done"])                         # [K, T]
-    # Steps after a termination do not count (an episode ends at its first done).
-    alive = np.cumsum(done, axis=1) - done == 0
+    alive = alive_steps(traj["done"])
     returns = (reward.mean(axis=-1) * alive).sum(axis=1)
     out = {"episodes": int(reward.shape[0]), "return_mean": float(returns.mean()),
            "return_std": float(returns.std()), "returns": returns.tolist(),
@@ -252,14 +267,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         raise ConfigError("--set: not with --gymnasium (the referee's environment is Gymnasium's own)")
 
     if args.all_seeds:
-        from imarl_jax import checkpoint
-        seeds_file = os.path.join(args.run, "seeds.json")
-        if os.path.exists(seeds_file):  # no restore of a full checkpoint just to count the seeds
-            with open(seeds_file) as f:
-                count = len(json.load(f))
-        else:
-            count = len(checkpoint.load_export(args.run, args.step)["meta"]["seeds"])
-        indices = list(range(count))
+        indices = list(range(seed_count(args.run, args.step)))
     else:
         indices = [args.seed]
     if args.gymnasium:  # the referee steps one CPU simulator at a time: seed by seed

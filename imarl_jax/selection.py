@@ -92,10 +92,10 @@ class Candidate:
 
 def candidate_episodes(run: str, episodes: int, key: int) -> list[Candidate]:
     """Every seed's policy of a run, rolled out in one vmapped program."""
-    from imarl_jax import checkpoint, evaluate
+    from imarl_jax import evaluate
 
     config = load_config(os.path.join(run, "config.yaml"))
-    indices = list(range(len(checkpoint.load_export(run)["meta"]["seeds"])))
+    indices = list(range(evaluate.seed_count(run)))
     trainer, params, scaler, seeds, export = evaluate.load_policies(run, indices)
     reward, per_seed = evaluate.learned_reward_of(run, trainer, export, indices)
     rollout = jax.vmap(evaluate.make_rollout(trainer, episodes, record=True), in_axes=(0, 0, None))
@@ -103,8 +103,7 @@ def candidate_episodes(run: str, episodes: int, key: int) -> list[Candidate]:
     out = []
     for j, i in enumerate(indices):
         traj = jax.tree_util.tree_map(lambda x: x[j], trajs)
-        done = np.asarray(traj["done"])
-        alive = np.cumsum(done, axis=1) - done == 0
+        alive = evaluate.alive_steps(traj["done"])
         summary = evaluate.summarise(traj)
         report = {"run": run, "seed": seeds[i], "env_steps": int(np.asarray(export["env_steps"])[i]),
                   "return_mean": summary["return_mean"]}
