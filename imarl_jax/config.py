@@ -82,6 +82,11 @@ class VracerConfig:
     log_rho_clip: float = spec(7.0, low=0.0, low_open=True)
     mean_penalty: float = spec(0.0, low=0.0, doc="lambda of a loss on a policy mean outside the action box "
                                "(not in SPEC; 0 = off): lambda sum_a max(0, |m - centre| / half_range - 1)^2")
+    reward_scale: float = spec(1.0, low=0.0, low_open=True,
+                               doc="factor on the reward that replay stores for the policy (environment, learned "
+                                   "or frozen; not in SPEC; 1 = off); returns in the metrics stay unscaled. Why: "
+                                   "ReF-ER's KL term does not scale with the reward, and a learned reward of "
+                                   "0.02 per step leaves it dominant (RESULTS session 27)")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -125,6 +130,10 @@ class GclConfig:
     demo_batch: int = spec(16, low=1, doc="M1 demonstration trajectories per reward update")
     background_batch: int = spec(16, low=1, doc="M2 background trajectories per reward update")
     background_size: int = spec(512, low=1, doc="per-agent trajectories kept; held as size // N episodes")
+    background_inserts: int = spec(1, low=1, doc="newest finished episodes (each with the current policy as its "
+                                   "snapshot) entering the background set per reward update; SPEC 5 and the swarm: 1 "
+                                   "(25 trajectories); with N = 1 (MuJoCo) 1 replaces a set of 512 only every 5 M "
+                                   "steps (RESULTS session 26)")
     pooling: str = spec("full", choices=("full", "minibatch"),
                         doc="importance-weight pool: every distribution, or the sampled ones (reference)")
     learning_rate: float = spec(1e-4, low=0.0, low_open=True, doc="reward Adam step (reference: 1e-4 / N)")
@@ -178,6 +187,10 @@ class Config:
             if self.gcl.background_size < agents:
                 raise ConfigError(f"gcl.background_size: {self.gcl.background_size} is out of range; must be >= "
                                   f"the agents of one episode ({agents})")
+            slots = self.gcl.background_size // agents
+            if self.gcl.background_inserts > slots:
+                raise ConfigError(f"gcl.background_inserts: {self.gcl.background_inserts} is out of range; must be "
+                                  f"<= the episodes the background set holds ({slots})")
             if self.gcl.reward_every % self.train.num_envs:
                 raise ConfigError(f"gcl.reward_every: {self.gcl.reward_every} must be a multiple of train.num_envs "
                                   f"({self.train.num_envs})")

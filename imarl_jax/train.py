@@ -308,11 +308,11 @@ class Trainer:
                 lambda s: (jnp.zeros(value.shape, value.dtype), s, next_obs), env_state)
         else:
             final_value, env_state, obs = episode_ends(env_state)
-        stored_reward = self._replay_reward(state, scaled, action, reward)
-        mem = replay.insert(state.replay, scaled, action, mean, std, stored_reward, value, terminated, truncated,
-                            next_scaled, final_value, row=step % state.replay.rows)  # == cursor, unbatched
+        policy_reward = self._replay_reward(state, scaled, action, reward)
+        mem = replay.insert(state.replay, scaled, action, mean, std, hp.vracer.reward_scale * policy_reward, value,
+                            terminated, truncated, next_scaled, final_value, row=step % state.replay.rows)  # == cursor
         tracker, metrics = self._track(state.episodes, state.metrics, reward, info, done, state.env_steps + e,
-                                       learned_reward=stored_reward)
+                                       learned_reward=policy_reward)
         state = state.replace(replay=mem, env_state=env_state, obs=obs, episodes=tracker, metrics=metrics,
                               key=key, env_steps=state.env_steps + e)
         if not learning:
@@ -461,6 +461,7 @@ class Trainer:
         def chunk(start, c, index, fresh, reward):
             take = lambda x: jax.lax.dynamic_slice_in_dim(x, start, c)  # noqa: E731
             rows = self._agent_rewards(self.reward_fn(params, take(mem.obs), take(mem.action)))
+            rows = hp.vracer.reward_scale * rows
             return jax.lax.dynamic_update_slice_in_dim(reward, rows, start, 0)
         reward = replay.over_row_chunks(mem.rows, self.config.gcl.refresh_chunk, chunk, mem.reward, min_chunks=1)
         mem = replay.set_rewards(mem, reward)
@@ -469,9 +470,15 @@ class Trainer:
 
     def _reward_update(self, state: TrainState, hp: HParams, key: jax.Array, step, demos) -> TrainState:
         cfg = self.config.gcl
-        newest = replay.finished_episodes(state.replay, 1)
+        inserts = cfg.background_inserts
+        newest = replay.finished_episodes(state.replay, inserts)
         fresh = newest.valid & (step - newest.age > state.gcl.background.last_insert_step)
-        state = self._insert_episode(state, newest.replace(valid=fresh), 0, step, demos)
+        newest = newest.replace(valid=fresh)
+        if inserts == 1:
+            state = self._insert_episode(state, newest, 0, step, demos)
+        else:  # oldest first, so that the FIFO evicts the oldest; O(inserts x pool x T) per reward update
+            state = jax.lax.fori_loop(0, inserts, lambda j, s: self._insert_episode(s, newest, inserts - 1 - j, step,
+                                                                                      demos), state)
 
         def one_step(g, k):
             return gcl.update(g, k, hp.gcl, self.reward_fn, self.reward_optimizer, demos, self._rescale(state),

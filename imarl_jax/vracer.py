@@ -33,6 +33,7 @@ class HParams:
     beta: jax.Array
     annealing: jax.Array
     mean_penalty: jax.Array  # lambda of the optional mean-outside-the-box loss (0: off)
+    reward_scale: jax.Array  # factor on the rewards replay stores (1: off); applied by train.py
 
     @classmethod
     def from_config(cls, vracer_config) -> "HParams":
@@ -40,7 +41,7 @@ class HParams:
         f = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
         return cls(gamma=f(c.gamma), learning_rate=f(c.learning_rate), cutoff=f(c.cutoff),
                    target_off_policy=f(c.target_off_policy), beta=f(c.beta), annealing=f(c.annealing),
-                   mean_penalty=f(c.mean_penalty))
+                   mean_penalty=f(c.mean_penalty), reward_scale=f(c.reward_scale))
 
 
 @struct.dataclass

@@ -1,5 +1,6 @@
 """IMARL end to end on a tiny swarm: GCL inside the training scan, its invariants, reward transfer."""
 
+import dataclasses
 import json
 import os
 import shutil
@@ -10,7 +11,8 @@ import numpy as np
 import pytest
 
 import envs
-from imarl_jax import checkpoint, config as cfg, demos as demos_lib, evaluate, gcl, reward as reward_lib, runner, train
+from imarl_jax import (checkpoint, config as cfg, demos as demos_lib, evaluate, gcl, replay as replay_lib,
+                       reward as reward_lib, runner, train)
 
 TINY_IRL = ["env.num_fish=4", "env.num_neighbours=2", "env.episode_length=10", "train.num_envs=2",
             "train.total_steps=240", "train.log_every=40", "train.checkpoint_every=120", "train.progress=false",
@@ -266,6 +268,58 @@ def test_mean_policy_reward_gives_every_agent_the_school_mean(irl_run, tmp_path)
     np.testing.assert_allclose(s.replay.reward, expected, rtol=1e-5, atol=1e-6)
     rows = [json.loads(line) for line in open(tmp_path / "run" / "metrics.jsonl")]
     assert rows[-1]["reward_updates"] == 20 and np.isfinite(rows[-1]["demo_return"])
+
+
+def test_background_inserts_puts_the_newest_episodes_in_oldest_first_and_keeps_the_cache_exact(irl_run):
+    """With N = 1 (MuJoCo) one insert per reward update left the seeded, untrained-policy episodes
+    in a 512 set for 5 M steps (RESULTS session 26); `gcl.background_inserts` puts the k newest."""
+    config, run_dir, _ = irl_run
+    _, states, _ = checkpoint.restore(run_dir)
+    state = jax.tree_util.tree_map(lambda x: x[0], states)
+    state = state.replace(gcl=state.gcl.replace(background=state.gcl.background.replace(
+        last_insert_step=jnp.int32(-1))))   # every finished episode in replay counts as new
+    trainer = train.make_train(dataclasses.replace(config, gcl=dataclasses.replace(config.gcl, background_inserts=2)))
+    demos, step = trainer.demo_data(), jnp.int32(config.train.total_steps // config.train.num_envs - 1)
+    before = state.gcl.background
+    after = trainer._reward_update(state, trainer.hparams(), jax.random.PRNGKey(3), step, demos)
+    bg = after.gcl.background
+    slots = bg.slots
+    assert int(bg.cursor) == (int(before.cursor) + 2) % slots
+    newest = replay_lib.finished_episodes(state.replay, 2)
+    t = trainer.env.episode_length
+    for i, slot in ((1, int(before.cursor)), (0, (int(before.cursor) + 1) % slots)):  # oldest first
+        obs, action = replay_lib.episode_steps(state.replay, newest.start[i], newest.env[i], t)
+        np.testing.assert_array_equal(bg.obs[slot], obs)
+        np.testing.assert_array_equal(bg.action[slot], action)
+        assert int(bg.length[slot]) == int(newest.length[i])
+    fns = tuple(trainer._controller_fn(c) for c in after.gcl.controllers)
+    full = gcl.full_log_q(trainer._policy_log_prob, fns, bg, demos, trainer._rescale(after))
+    np.testing.assert_allclose(after.gcl.log_q, full, rtol=1e-4, atol=1e-2)
+    with pytest.raises(cfg.ConfigError, match="gcl.background_inserts"):
+        cfg.from_dict(cfg.apply_overrides({}, [*TINY_IRL, "gcl.background_inserts=4"]))  # 12 // 4 fish = 3 slots
+
+
+def test_reward_scale_multiplies_what_replay_stores_and_leaves_the_returns_unscaled(irl_run):
+    """`vracer.reward_scale` (RESULTS session 27): the policy trains on c x the learned reward, in
+    the inserted step and in every refreshed one; the learned-return metric stays the reward's own."""
+    config, run_dir, _ = irl_run
+    _, states, _ = checkpoint.restore(run_dir)
+    state = jax.tree_util.tree_map(lambda x: x[0], states)
+    trainer = train.make_train(config)
+    hp = trainer.hparams()
+    scaled_hp = hp.replace(vracer=hp.vracer.replace(reward_scale=jnp.float32(3.0)))
+    step = jnp.int32(config.train.total_steps // config.train.num_envs)
+    plain, tripled = (trainer.iteration(state, h, step) for h in (hp, scaled_hp))
+    row = int(step) % state.replay.rows
+    np.testing.assert_array_equal(np.asarray(tripled.replay.reward[row]), 3.0 * np.asarray(plain.replay.reward[row]))
+    assert np.any(np.asarray(plain.replay.reward[row]) != 0.0)
+    np.testing.assert_array_equal(tripled.episodes.learned, plain.episodes.learned)
+    np.testing.assert_array_equal(tripled.metrics.learned_returns, plain.metrics.learned_returns)
+    np.testing.assert_array_equal(tripled.metrics.returns, plain.metrics.returns)
+    plain, tripled = (trainer._refresh_rewards(state, h) for h in (hp, scaled_hp))
+    np.testing.assert_array_equal(np.asarray(tripled.replay.reward), 3.0 * np.asarray(plain.replay.reward))
+    with pytest.raises(cfg.ConfigError, match="vracer.reward_scale"):
+        cfg.from_dict(cfg.apply_overrides({}, ["vracer.reward_scale=0"]))
 
 
 def test_gcl_config_errors(tmp_path):
