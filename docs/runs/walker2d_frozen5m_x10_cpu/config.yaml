@@ -5,13 +5,13 @@ env:
   ls_iterations: 8
   reset_noise_scale: null
 train:
-  total_steps: 10000000
+  total_steps: 1024000
   num_envs: 32
   log_every: 64000
   checkpoint_every: 256000
   seed: 0
   updates_per_step: 1.0
-  keep_checkpoints: 2
+  keep_checkpoints: 3
   tensorboard: false
   progress: true
   eval_episodes: 2
