@@ -163,7 +163,8 @@ print("SHARDED_OK")
 
 def test_sharded_over_four_host_devices_equals_unsharded(grid_run, tmp_path):
     script = SHARDED.format(root=ROOT, tiny=TINY, grid=GRID, out=str(tmp_path / "sharded"))
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4", "JAX_PLATFORMS": "cpu"}
+    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=4".strip()  # keep conftest's
+    env = {**os.environ, "XLA_FLAGS": flags, "JAX_PLATFORMS": "cpu"}
     proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=600,
                           check=False)
     assert "SHARDED_OK" in proc.stdout, proc.stderr[-2000:]

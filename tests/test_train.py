@@ -204,15 +204,22 @@ class _MayTerminate:
 
 def test_scheduled_reset_equals_the_reset_on_every_step(trainer):
     """On fixed-length episodes the reset and the final-state V run only at episode ends (a cond
-    on the step); the run must equal, bitwise, the path that computes them on every step."""
+    on the step); the run must equal the path that computes them on every step: every integer
+    and flag exactly, floats to float32 rounding (the two are different programs, which XLA may
+    fuse differently; a missed or extra reset moves observations, rewards and parameters by far more)."""
     hp = trainer.hparams()
     n = trainer.learning_starts() + 3 * trainer.block_length  # several episodes, with updates
     scheduled, _ = train.make_advance(trainer, n)(train.init_states(trainer, [0]), hp, jnp.int32(0))
     every = dataclasses.replace(trainer, env=_MayTerminate(trainer.env))
     everywhere, _ = train.make_advance(every, n)(train.init_states(every, [0]), hp, jnp.int32(0))
     assert int(scheduled.replay.final_cursor.sum()) > 0  # truncated episodes were stored
-    jax.tree_util.tree_map_with_path(lambda path, a, b: np.testing.assert_array_equal(
-        np.asarray(a), np.asarray(b), err_msg=jax.tree_util.keystr(path)), scheduled, everywhere)
+    def same(path, a, b):
+        a, b = np.asarray(a), np.asarray(b)
+        if np.issubdtype(a.dtype, np.floating):
+            np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-7, err_msg=jax.tree_util.keystr(path))
+        else:
+            np.testing.assert_array_equal(a, b, err_msg=jax.tree_util.keystr(path))
+    jax.tree_util.tree_map_with_path(same, scheduled, everywhere)
 
 
 def test_unrolled_scan_trains_the_same(trainer):
