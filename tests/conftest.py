@@ -25,8 +25,11 @@ def _xla_knows(flags: str) -> bool:
     for answer in ("yes", "no"):
         if os.path.exists(f"{marker}.{answer}"):
             return answer == "yes"
-    probe = subprocess.run([sys.executable, "-c", "import jax; jax.devices()"], capture_output=True, check=False,
-                           env={**os.environ, "JAX_PLATFORMS": "cpu", "XLA_FLAGS": flags}, timeout=120)
+    try:
+        probe = subprocess.run([sys.executable, "-c", "import jax; jax.devices()"], capture_output=True,
+                               check=False, env={**os.environ, "JAX_PLATFORMS": "cpu", "XLA_FLAGS": flags}, timeout=120)
+    except subprocess.TimeoutExpired:
+        return False  # not remembered: a busy machine is no answer
     answer = "yes" if probe.returncode == 0 else "no"
     open(f"{marker}.{answer}", "w").close()
     return answer == "yes"
