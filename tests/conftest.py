@@ -4,8 +4,8 @@ import sys
 # Tests run on the CPU; keep XLA from grabbing every core for intra-op threads of tiny programs,
 # and compile without LLVM's optimisations: the suite's programs are small and compile-bound, so
 # this cuts it by a fifth (13:34 -> 10:52 on 2 cores); tests compare runs of one setting.
-# XLA:CPU's newer fusion emitters compile the suite's programs about half as fast as the classic
-# ones (a tiny IRL run: 69 s -> 37 s on a slow core, jaxlib 0.10.2); an unknown flag aborts XLA,
+# XLA:CPU's newer fusion emitters take about twice as long as the classic ones to compile the
+# suite's programs (a tiny IRL run: 69 s -> 37 s on a slow core, jaxlib 0.10.2); an unknown flag aborts XLA,
 # so a jaxlib that lacks it (probed once per version, in a subprocess) runs without it.
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 BASE_FLAGS = "--xla_cpu_multi_thread_eigen=false --xla_backend_optimization_level=0"

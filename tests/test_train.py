@@ -205,7 +205,7 @@ class _MayTerminate:
 def test_scheduled_reset_equals_the_reset_on_every_step(trainer):
     """On fixed-length episodes the reset and the final-state V run only at episode ends (a cond
     on the step); the run must equal the path that computes them on every step: every integer
-    and flag exactly, floats to float32 rounding (the two are different programs, which XLA may
+    and flag exactly, floats to rounding, rtol 1e-4 (the two are different programs, which XLA may
     fuse differently; a missed or extra reset moves observations, rewards and parameters by far more)."""
     hp = trainer.hparams()
     n = trainer.learning_starts() + 3 * trainer.block_length  # several episodes, with updates
