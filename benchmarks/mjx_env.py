@@ -1,12 +1,14 @@
 """Environment steps per second of the MJX tasks, one JSON line per (task, E).
 
     python benchmarks/mjx_env.py [--tasks swimmer hopper walker2d] [--sizes 1 64 1024 4096]
-                                 [--steps 100] [--solver-iterations 16] [--brax]
+                                 [--steps 100] [--solver-iterations 16] [--mjx-step] [--brax]
 
 Each case jits `steps` vmapped steps of E environments as one scan (random actions in the box,
 no resets: the physics cost is what is measured) and reports environment steps per second and the
 compile time. `--brax` adds Brax's own MJX Hopper and Walker2d (`brax.envs`, backend mjx), run
 the same way, as a peer (Brax's models are tuned for speed, so they are not the same physics).
+`--mjx-step` steps with `mujoco.mjx.step` instead of the default RK4 stage loop
+(`env.rk4_stage_loop=false`), for the A/B of compile time and speed.
 """
 
 import argparse
@@ -44,8 +46,9 @@ def time_steps(reset, step, act_dim: int, low: float, high: float, size: int, st
     return compile_s, size * steps / (time.perf_counter() - start)
 
 
-def ours(task: str, iterations: int):
-    env = envs.make(task, solver_iterations=iterations, ls_iterations=max(1, iterations // 2))
+def ours(task: str, iterations: int, stage_loop: bool = True):
+    env = envs.make(task, solver_iterations=iterations, ls_iterations=max(1, iterations // 2),
+                    rk4_stage_loop=stage_loop)
     reset = lambda k: env.reset(k)[0]  # noqa: E731
     step = lambda s, a: env.step(s, a[None])[0]  # noqa: E731
     return reset, step, env.act_dim, env.action_low, env.action_high
@@ -63,17 +66,19 @@ def main(argv=None) -> None:
     parser.add_argument("--sizes", nargs="+", type=int, default=[1, 64, 1024, 4096])
     parser.add_argument("--steps", type=int, default=100)
     parser.add_argument("--solver-iterations", type=int, default=16, help="line search: half of it")
+    parser.add_argument("--mjx-step", action="store_true", help="mujoco.mjx.step, not the RK4 stage loop")
     parser.add_argument("--brax", action="store_true", help="also Brax's MJX hopper and walker2d")
     args = parser.parse_args(argv)
     cases = [("imarl_jax", t) for t in args.tasks]
     if args.brax:
         cases += [("brax", t) for t in ("hopper", "walker2d")]
     for source, task in cases:
-        reset, step, act_dim, low, high = ours(task, args.solver_iterations) if source == "imarl_jax" else brax_peer(task)
+        reset, step, act_dim, low, high = ours(task, args.solver_iterations, not args.mjx_step) if source == "imarl_jax" else brax_peer(task)
         for size in args.sizes:
             compile_s, rate = time_steps(reset, step, act_dim, low, high, size, args.steps)
             print(json.dumps({"benchmark": "mjx_env", "source": source, "task": task, "num_envs": size,
                               "steps": args.steps, "solver_iterations": args.solver_iterations if source == "imarl_jax" else None,
+                              "rk4_stage_loop": (not args.mjx_step) if source == "imarl_jax" else None,
                               "env_steps_per_s": rate, "compile_s": compile_s, "backend": jax.default_backend(),
                               "device": getattr(jax.devices()[0], "device_kind", "cpu"), "jax": jax.__version__}),
                   flush=True)

@@ -21,6 +21,14 @@ grows with them (a vmapped batch iterates until its slowest environment converge
 16 / 8 instead of the XML's 100 / 50, is measured (docs/RESULTS.md): the same parity with
 Gymnasium on all three tasks to every digit, the same return of a trained Hopper policy, 17-19%
 faster on the CPU. 4 / 2 breaks Walker2d's parity.
+
+`env.rk4_stage_loop` (default on) steps with `rk4_step` below instead of `mujoco.mjx.step`: the
+same RK4 integrator, but its four forward passes run in one loop, so the physics is traced and
+compiled once per frame instead of four times (MJX unrolls three of them). It is the same
+arithmetic in the same order, so it agrees with `mjx.step` to float32 rounding (XLA fuses the two
+programs differently); compiling a vmapped Hopper step took 13 s instead of 40 s (one slow CPU
+core, docs/RESULTS.md). It covers what these tasks have (hinge and slide joints, no actuator
+activations); other models fall back to `mjx.step`.
 """
 
 from __future__ import annotations
@@ -34,6 +42,7 @@ import os
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from envs import base
@@ -72,6 +81,8 @@ class LocomotionParams:
     solver_iterations: int = spec(16, low=1, doc="MJX constraint solver iterations (Gymnasium's XML: 100)")
     ls_iterations: int = spec(8, low=1, doc="MJX line-search iterations (Gymnasium's XML: 50)")
     reset_noise_scale: float | None = spec(None, low=0.0, doc="None: the task's v4 default")
+    rk4_stage_loop: bool = spec(True, doc="RK4's four forward passes in one loop (compiles ~3x faster); "
+                                          "false: mujoco.mjx.step")
 
 
 @struct.dataclass
@@ -108,6 +119,44 @@ def _load(xml: str, solver_iterations: int, ls_iterations: int):
     model.opt.ls_iterations = ls_iterations
     with jax.ensure_compile_time_eval():  # concrete arrays even when first asked for inside a jit
         return model, mjx.put_model(model)
+
+
+# Butcher tableau of MuJoCo's RK4 (mjx/_src/forward.py): stage i > 0 evaluates the state advanced by
+# STAGE_A[i] * dt along stage i-1's derivatives, at time t + STAGE_A[i] * dt; the step advances
+# along the STAGE_B-weighted sum. Stage 0 is the plain forward pass at the current state.
+STAGE_A = np.array([0.0, 0.5, 0.5, 1.0])
+STAGE_B = np.array([1.0, 2.0, 2.0, 1.0]) / 6.0
+
+
+def supports_stage_loop(model) -> bool:
+    """`rk4_step` integrates positions as qpos + dt * qvel and has no activations: hinge and
+    slide joints only, na == 0, and the RK4 integrator."""
+    import mujoco
+    simple = {int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE)}
+    return (model.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4 and model.na == 0
+            and model.nq == model.nv and all(int(t) in simple for t in model.jnt_type))
+
+
+def rk4_step(mx, d0):
+    """One `mujoco.mjx.step` (RK4) with its four forward passes as one loop body: the same
+    arithmetic in the same order (`mjx/_src/forward.py: rungekutta4, _advance`), for models that
+    `supports_stage_loop`."""
+    mjx = _mjx()
+    dt = mx.opt.timestep
+
+    def stage(carry, tableau):
+        qvel_sum, qacc_sum, k_qvel, k_qacc, d = carry
+        a, b = tableau
+        # Stage 0 has a = 0 and k = 0: exactly the current state.
+        d = d.replace(qpos=d0.qpos + dt * (a * k_qvel), qvel=d0.qvel + (a * k_qacc) * dt, time=d0.time + a * dt)
+        d = mjx.forward(mx, d)
+        return (qvel_sum + b * d.qvel, qacc_sum + b * d.qacc, d.qvel, d.qacc, d), None
+
+    zero = jnp.zeros_like(d0.qvel)
+    tableau = (jnp.asarray(STAGE_A, d0.qvel.dtype), jnp.asarray(STAGE_B, d0.qvel.dtype))
+    (qvel_sum, qacc_sum, _, _, d), _ = jax.lax.scan(stage, (zero, zero, zero, zero, d0), tableau)
+    return d.replace(qpos=d0.qpos + dt * qvel_sum, qvel=d0.qvel + qacc_sum * dt, time=d0.time + dt,
+                     qacc_warmstart=d.qacc)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -174,11 +223,17 @@ class LocomotionEnv:
         return self.state_from(qpos, qvel)
 
     def state_from(self, qpos: jax.Array, qvel: jax.Array) -> tuple[LocomotionState, jax.Array]:
-        """The state with these joint positions and velocities (Gymnasium's `set_state`)."""
-        mjx = _mjx()
-        mx = self.models[1]
-        data = mjx.make_data(mx).replace(qpos=qpos, qvel=qvel)
-        state = LocomotionState(data=mjx.forward(mx, data), t=jnp.int32(0))
+        """The state with these joint positions and velocities (Gymnasium's `set_state`).
+
+        Without `set_state`'s forward pass: the observation needs only qpos and qvel, and the next
+        step starts with a forward pass that recomputes every derived quantity from them (the
+        solver's warm start, `qacc_warmstart`, is not one of them), so the step is the same. It
+        saves one of 17 forward passes per step where training resets every environment each
+        step, and one physics copy in every compiled program. Body positions, contacts and the
+        like in `state.data` are zeros until then: `mjx.forward(env.models[1], state.data)` fills
+        them."""
+        data = _mjx().make_data(self.models[1]).replace(qpos=qpos, qvel=qvel)
+        state = LocomotionState(data=data, t=jnp.int32(0))
         return state, self.observe(state)
 
     def step(self, state: LocomotionState, action: jax.Array, key: jax.Array | None = None):
@@ -190,7 +245,10 @@ class LocomotionEnv:
         action = action[0]
         data = state.data.replace(ctrl=action)
         before = data.qpos[0]
-        data = jax.lax.fori_loop(0, task.frame_skip, lambda _, d: mjx.step(mx, d), data)
+        physics_step = mjx.step
+        if self.params.rk4_stage_loop and supports_stage_loop(self.models[0]):
+            physics_step = rk4_step
+        data = jax.lax.fori_loop(0, task.frame_skip, lambda _, d: physics_step(mx, d), data)
         x_velocity = (data.qpos[0] - before) / self.dt
         healthy = self.is_healthy(data.qpos, data.qvel)
         reward = x_velocity + task.healthy_reward - task.ctrl_cost_weight * jnp.sum(action ** 2)

@@ -34,6 +34,33 @@ def test_parity_with_gymnasium_v4_for_120_steps(task):
         assert result["first_termination"] is not None and result["first_termination"] < 100, result
 
 
+def test_rk4_stage_loop_is_mujocos_rk4_step():
+    """One RK4 frame of `rk4_step` (the default physics step) against MuJoCo's own float64
+    `mj_step` from a state with 6 contacts. Measured: 2.5e-5 in qvel (float32 solver), while
+    semi-implicit Euler instead of RK4 is off by 6e-2 and any wrong stage weight by far more than
+    the 1e-4 allowed."""
+    import mujoco
+    from mujoco import mjx
+    from envs import mjx_locomotion
+    assert all(mjx_locomotion.supports_stage_loop(envs.make(t).models[0]) for t in ("swimmer", "hopper", "walker2d"))
+    env = envs.make("walker2d")
+    model, mx = env.models
+    rng = np.random.default_rng(0)
+    qpos = model.qpos0 + rng.uniform(-0.05, 0.05, model.nq)
+    qpos[1] -= 0.05  # feet into the floor: the contact solver runs
+    qvel, ctrl = rng.uniform(-1, 1, model.nv), rng.uniform(-1, 1, model.nu)
+    reference = mujoco.MjData(model)
+    reference.qpos[:], reference.qvel[:], reference.ctrl[:] = qpos, qvel, ctrl
+    mujoco.mj_step(model, reference)
+    assert reference.ncon >= 4
+    data = mjx.make_data(mx).replace(qpos=jnp.asarray(qpos, jnp.float32), qvel=jnp.asarray(qvel, jnp.float32),
+                                     ctrl=jnp.asarray(ctrl, jnp.float32))
+    ours = jax.jit(lambda d: mjx_locomotion.rk4_step(mx, d))(data)
+    np.testing.assert_allclose(np.asarray(ours.qpos), reference.qpos, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(ours.qvel), reference.qvel, rtol=0, atol=1e-4)
+    assert float(ours.time) == pytest.approx(reference.time)
+
+
 def test_interface_sizes_and_bounds_match_the_v4_spaces():
     gymnasium = pytest.importorskip("gymnasium")
     del gymnasium
