@@ -26,8 +26,8 @@ faster on the CPU. 4 / 2 breaks Walker2d's parity.
 same RK4 integrator, but its four forward passes run in one loop, so the physics is traced and
 compiled once per frame instead of four times (MJX unrolls three of them). It is the same
 arithmetic in the same order, so it agrees with `mjx.step` to float32 rounding (XLA fuses the two
-programs differently); compiling a vmapped Hopper step took 13 s instead of 40 s (one slow CPU
-core, docs/RESULTS.md). It covers what these tasks have (hinge and slide joints, no actuator
+programs differently); a program of 20 vmapped Hopper steps compiled in 44 s instead of 107 s
+(one slow CPU core, docs/RESULTS.md). It covers what these tasks have (hinge and slide joints, no actuator
 activations); other models fall back to `mjx.step`.
 """
 
