@@ -81,7 +81,7 @@ class LocomotionParams:
     solver_iterations: int = spec(16, low=1, doc="MJX constraint solver iterations (Gymnasium's XML: 100)")
     ls_iterations: int = spec(8, low=1, doc="MJX line-search iterations (Gymnasium's XML: 50)")
     reset_noise_scale: float | None = spec(None, low=0.0, doc="None: the task's v4 default")
-    rk4_stage_loop: bool = spec(True, doc="RK4's four forward passes in one loop (compiles ~3x faster); "
+    rk4_stage_loop: bool = spec(True, doc="RK4's four forward passes in one loop (physics compiles ~2.5x faster); "
                                           "false: mujoco.mjx.step")
 
 
