@@ -36,9 +36,9 @@ def test_parity_with_gymnasium_v4_for_120_steps(task):
 
 def test_rk4_stage_loop_is_mujocos_rk4_step():
     """One RK4 frame of `rk4_step` (the default physics step) against MuJoCo's own float64
-    `mj_step` from a state with 6 contacts. Measured: 2.5e-5 in qvel (float32 solver), while
-    semi-implicit Euler instead of RK4 is off by 6e-2 and any wrong stage weight by far more than
-    the 1e-4 allowed."""
+    `mj_step` from a state with 6 contacts. Measured: 2.5e-5 in qvel (float32 solver) and 2.5e-8
+    in qpos; semi-implicit Euler instead of RK4 is 6e-2 off in qvel, and equal stage weights
+    (1/4 each) miss qpos's 1e-6 at 4.9e-6."""
     import mujoco
     from mujoco import mjx
     from envs import mjx_locomotion
