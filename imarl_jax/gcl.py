@@ -104,6 +104,18 @@ class LearnedReward:
             return jnp.sum(rewards, axis=1)
         return jax.vmap(trajectory_sum)(rewards, length)
 
+    def discounted_returns(self, obs: jax.Array, action: jax.Array, gamma, length: jax.Array | None = None
+                           ) -> jax.Array:
+        """sum_{t < length} gamma^t r(s_t, a_t) of episodes [K, T, N, ...] -> [K, N]: the value at t = 0
+        that the policy's discounted objective sees, where `returns` counts every step alike (a
+        long episode of small rewards against a short one of larger rewards)."""
+        rewards = self(obs, action)                                    # [K, T, N]
+        discount = jnp.asarray(gamma, rewards.dtype) ** jnp.arange(rewards.shape[1], dtype=rewards.dtype)
+        discounted = rewards * discount[None, :, None]
+        if length is None:
+            return jnp.sum(discounted, axis=1)
+        return jax.vmap(trajectory_sum)(discounted, length)
+
 
 @struct.dataclass
 class Controller:

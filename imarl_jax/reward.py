@@ -5,13 +5,16 @@
     R = model.returns(obs, actions)                     # episodes [K, T, N, ...] -> returns [K, N]
 
     python -m imarl_jax.reward --run runs/NAME [--seed i] [--step S] --demos FILE.npz [FILE.npz ...]
-                               [--out rewards.npz]
+                               [--gamma G] [--out rewards.npz]
 
 The CLI reads any files in the demonstration format (`obs`, `actions`, optional `lengths`) and
 prints one JSON line per file with the per-agent returns under the learned reward, so one call
 ranks several behaviours (demonstrations, a policy's recorded episodes, other models) under one
-reward; `--out` (one file only) also saves the per-step rewards [K, T, N]. It works on the light
-export, so a run trained on a GPU can be evaluated on a CPU.
+reward, with the mean reward per valid step beside them (returns of episodes of different lengths
+mix how long and how well); `--gamma` adds the discounted return from t = 0, which is what a
+policy trained with that discount compares (a behaviour can win the undiscounted return and lose
+the discounted one); `--out` (one file only) also saves the per-step rewards [K, T, N]. It works on
+the light export, so a run trained on a GPU can be evaluated on a CPU.
 """
 
 from __future__ import annotations
@@ -37,10 +40,14 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--seed", type=int, default=None, help="seed index (default: every seed of the run)")
     parser.add_argument("--step", type=int, default=None, help="checkpoint step (default: the latest export)")
     parser.add_argument("--demos", required=True, nargs="+", help="episodes in the demonstration file format")
+    parser.add_argument("--gamma", type=float, default=None,
+                        help="also print the discounted return sum_t gamma^t r_t from t = 0")
     parser.add_argument("--out", default=None, help="save per-step rewards [seeds, K, T, N] to this .npz")
     args = parser.parse_args(argv)
     if args.out and len(args.demos) > 1:
         raise ConfigError(f"--out: saves the rewards of one --demos file; got {len(args.demos)} files")
+    if args.gamma is not None and not 0.0 < args.gamma <= 1.0:
+        raise ConfigError(f"--gamma: a discount in (0, 1]; got {args.gamma}")
     from imarl_jax import demos as demos_lib
     episodes = [demos_lib.load(path) for path in args.demos]   # every file checked before any model loads
     seeds = checkpoint.load_export(args.run, args.step)["meta"]["seeds"]
@@ -49,13 +56,21 @@ def main(argv: Sequence[str] | None = None) -> None:
     for path, data in zip(args.demos, episodes):
         per_step = [np.asarray(model(data.obs, data.actions)) for model in models]
         per_agent = [np.asarray(model.returns(data.obs, data.actions, data.lengths)) for model in models]
+        lengths = np.asarray(data.lengths)   # the loader fills in T for complete episodes
+        extra = {"reward_per_step": [float(r.sum() / (lengths.sum() * r.shape[1])) for r in per_agent],
+                 "mean_length": float(lengths.mean())}
+        if args.gamma is not None:
+            extra["gamma"] = args.gamma
+            extra["discounted_return_per_agent"] = [
+                float(np.asarray(model.discounted_returns(data.obs, data.actions, args.gamma, data.lengths)).mean())
+                for model in models]
         if args.out:
             np.savez(args.out, rewards=np.stack(per_step), returns=np.stack(per_agent))
         print(json.dumps({"run": args.run, "demos": path, "episodes": int(data.obs.shape[0]),
                           "seeds": [seeds[i] for i in indices],
                           **({"step": args.step} if args.step is not None else {}),
                           "return_per_agent": [float(r.mean()) for r in per_agent],
-                          "return_per_agent_std": [float(r.std()) for r in per_agent],
+                          "return_per_agent_std": [float(r.std()) for r in per_agent], **extra,
                           **({"out": args.out} if args.out else {})}))
 
 

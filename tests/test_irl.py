@@ -116,6 +116,22 @@ def test_reward_cli_reports_returns(irl_run, capsys, tmp_path):
     model = reward_lib.load(run_dir, seed=1)
     expected = np.asarray(model.returns(data["obs"][:3], data["actions"][:3])).mean()
     np.testing.assert_allclose(lines[1]["return_per_agent"][0], expected, rtol=1e-5)
+    # --gamma: the discounted return from t = 0 against a float64 NumPy sum, on episodes cut short.
+    cut = str(tmp_path / "cut.npz")
+    np.savez(cut, **{k: data[k] for k in data.files if k != "lengths"}, lengths=np.array([3, 7, 1, 5, 2, 4]))
+    reward_lib.main(["--run", run_dir, "--seed", "0", "--gamma", "0.9", "--demos", cut])
+    line = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    per_step = np.asarray(reward_lib.load(run_dir, seed=0)(data["obs"], data["actions"]), np.float64)  # [K, T, N]
+    lengths = np.array([3, 7, 1, 5, 2, 4])
+    valid = np.arange(per_step.shape[1])[None, :, None] < lengths[:, None, None]
+    discounted = np.sum(np.where(valid, per_step * 0.9 ** np.arange(per_step.shape[1])[None, :, None], 0.0), axis=1)
+    np.testing.assert_allclose(line["discounted_return_per_agent"][0], discounted.mean(), rtol=1e-5)
+    np.testing.assert_allclose(line["reward_per_step"][0], per_step[np.broadcast_to(valid, per_step.shape)].mean(),
+                               rtol=1e-5)
+    assert line["mean_length"] == lengths.mean()
+    with pytest.raises(SystemExit) as exit_info:
+        reward_lib.main(["--run", run_dir, "--gamma", "1.5", "--demos", cut])
+    assert exit_info.value.code == 2 and "--gamma" in capsys.readouterr().err
     with pytest.raises(SystemExit) as exit_info:   # --out takes one file
         reward_lib.main(["--run", run_dir, "--demos", config.gcl.demos, half, "--out", str(tmp_path / "r.npz")])
     assert exit_info.value.code == 2 and "--out" in capsys.readouterr().err
