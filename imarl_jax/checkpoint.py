@@ -102,8 +102,9 @@ def restore_tree(path: str, shapes):
 
 
 # Running sums added to the state after checkpoints were written: such a checkpoint restores
-# them as zeros (only the episodes in flight at the checkpoint lose their part; nothing learned).
-_NEWER_SUMS = {"learned", "learned_returns"}
+# them as zeros (only the episodes in flight at the checkpoint lose their part; nothing learned;
+# the reward statistics are summed per log interval, which checkpoints close).
+_NEWER_SUMS = {"learned", "learned_returns", "background_share"}
 
 
 def _restore_by_path(path: str, shapes, error: Exception):
@@ -121,7 +122,8 @@ def _restore_by_path(path: str, shapes, error: Exception):
             else:
                 node = None
             if node is None:
-                if key_path and getattr(key_path[-1], "name", None) in _NEWER_SUMS:
+                last = key_path[-1] if key_path else None   # a dataclass field (.name) or a dict key (.key)
+                if getattr(last, "name", getattr(last, "key", None)) in _NEWER_SUMS:
                     return jax.device_put(np.zeros(shape.shape, shape.dtype), device)
                 raise error
         if tuple(np.shape(node)) != tuple(shape.shape if shape.size else (1,)):

@@ -354,6 +354,17 @@ def effective_sample_size(log_w: jax.Array) -> jax.Array:
     return jnp.exp(2.0 * jax.nn.logsumexp(log_w) - jax.nn.logsumexp(2.0 * log_w))
 
 
+def background_share(log_w: jax.Array, returns: jax.Array, is_background: jax.Array) -> jax.Array:
+    """Share of the estimate sum_j w_j exp(R_j) of Z that the background trajectories carry
+    (`log_w` masked to -inf outside the minibatch). It is the whole weight with which the
+    objective pushes the reward of the policy's own behaviour down: near 0 the demonstrations
+    alone make up Z, and the reward stops separating them from the background. With weights
+    tempered by T that happens once R(demo) - R(background) exceeds about the gap of their log w,
+    (delta log q) / T: a cap on the reward's contrast (docs/RESULTS.md, session 31)."""
+    terms = log_w + returns
+    return jnp.exp(jax.nn.logsumexp(jnp.where(is_background, terms, -jnp.inf)) - jax.nn.logsumexp(terms))
+
+
 # ----------------------------------------------------------------------------- the objective and the update
 
 
@@ -442,6 +453,8 @@ def update(state: GCLState, key: jax.Array, hp: HParams, reward_fn: Callable, op
     masked = jnp.where(batch.valid, log_w, -jnp.inf)
     stats = {"objective": -loss, "log_z": log_z, "ess": effective_sample_size(masked),
              "ess_z": effective_sample_size(masked + returns),
+             "background_share": background_share(masked, returns,
+                                                  jnp.arange(returns.shape[0]) >= demo_batch + negative_batch),
              "demo_return": _masked_mean(returns[:demo_batch], batch.valid[:demo_batch]),
              "background_return": _masked_mean(returns[demo_batch + negative_batch:],
                                                batch.valid[demo_batch + negative_batch:])}

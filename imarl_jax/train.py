@@ -79,7 +79,7 @@ EPISODE_LOG = 256  # finished episodes recorded one by one per log interval (the
 
 SATURATION_ROWS = 1024  # newest replay rows whose behaviour policy the log's mean_at_bound describes
 
-REWARD_STATS = ("demo_return", "background_return", "log_z", "ess", "ess_z", "objective")
+REWARD_STATS = ("demo_return", "background_return", "log_z", "ess", "ess_z", "background_share", "objective")
 
 
 @struct.dataclass

@@ -213,6 +213,24 @@ def test_effective_sample_size():
                                rtol=1e-5)
 
 
+def test_background_share_is_the_backgrounds_part_of_z_and_its_pull_on_the_gradient():
+    log_w = np.array([-5.0, -4.5, 0.5, 1.0, -np.inf])   # 2 demonstrations, 2 background, 1 outside the batch
+    returns = np.array([20.0, 18.0, 3.0, 9.0, 50.0])
+    is_background = np.array([False, False, True, True, True])
+    terms = np.where(np.isinf(log_w), 0.0, np.exp(log_w + returns))
+    expected = terms[2:].sum() / terms.sum()
+    share = gcl.background_share(jnp.asarray(log_w, jnp.float32), jnp.asarray(returns, jnp.float32), jnp.asarray(is_background))
+    np.testing.assert_allclose(share, expected, rtol=1e-5)
+    # It is minus the objective's derivative by the background's returns, summed.
+    grad = jax.grad(lambda r: gcl.objective(r, jnp.asarray(log_w, jnp.float32), 2)[0])(jnp.asarray(returns, jnp.float32))
+    np.testing.assert_allclose(-np.sum(np.asarray(grad)[2:4]), expected, rtol=1e-5)
+    # Tempering caps the reward's contrast: at a demonstration lead of 16 the background of
+    # Walker2d (log w 5.4 above the demonstrations' at T = 1000) no longer counts; at T = 100 it does.
+    lead = lambda gap: float(gcl.background_share(jnp.asarray([0.0, gap]), jnp.asarray([16.0, 0.0]),  # noqa: E731
+                                                  jnp.asarray([False, True])))
+    assert lead(5.4) < 1e-4 and lead(53.0) > 0.99
+
+
 def test_objective_gradient_against_finite_differences():
     reward = networks.Reward(widths=(6,), output_scale=1.0)
     key = jax.random.PRNGKey(5)

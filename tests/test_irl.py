@@ -42,6 +42,7 @@ def test_irl_run_logs_reward_metrics_and_exports(irl_run):
             assert r[key] is not None and np.isfinite(r[key]), key
         assert r["reward_updates"] == 100  # after every learning iteration, 20 (learning_starts) to 119
         assert 1.0 <= r["ess"] <= 8.0
+        assert 0.0 <= r["background_share"] <= 1.0
     export = checkpoint.load_export(run_dir)
     assert export["meta"]["seeds"] == [0, 1]
     assert "reward_params" in export and "controller" in export

@@ -369,6 +369,15 @@ def test_a_checkpoint_from_before_the_learned_return_sums_restores_them_as_zeros
     np.testing.assert_array_equal(back.learned, np.zeros(3, np.float32))
     with pytest.raises(ValueError):
         checkpoint.restore_tree(path, jax.eval_shape(lambda: Renamed(old.returns, jnp.ones(3))))
+    # A reward statistic added to `MetricSums.reward` (a dict: its key path ends in a dict key,
+    # not a field name), as `background_share` in session 31.
+    checkpoint.save(str(tmp_path), {"reward": {"ess": jnp.float32(4.0)}}, step=3)
+    path = str(tmp_path / "checkpoints" / "3")
+    newer = checkpoint.restore_tree(path, jax.eval_shape(lambda: {"reward": {"ess": jnp.float32(0),
+                                                                              "background_share": jnp.float32(1)}}))
+    assert float(newer["reward"]["ess"]) == 4.0 and float(newer["reward"]["background_share"]) == 0.0
+    with pytest.raises(ValueError):
+        checkpoint.restore_tree(path, jax.eval_shape(lambda: {"reward": {"ess": jnp.float32(0), "other": jnp.float32(1)}}))
 
 
 def test_nan_stops_with_intact_checkpoint(tmp_path):
