@@ -30,8 +30,7 @@ from imarl_jax import checkpoint, gcl, train  # noqa: E402
 
 def trajectory_returns(reward, obs, action, length):
     """R of trajectories [M, T, D] (rescaled observations) under a reward of rescaled inputs."""
-    mask = jnp.arange(obs.shape[1])[None, :] < length[:, None]
-    return np.asarray(jnp.sum(jnp.where(mask, reward(obs, action), 0.0), axis=1), np.float64)
+    return np.asarray(jax.vmap(gcl.trajectory_sum)(reward(obs, action), length), np.float64)
 
 
 def main() -> None:
@@ -46,11 +45,7 @@ def main() -> None:
     trainer = train.make_train(config)
     if state.gcl is None:
         sys.exit(f"{args.run}: not an IRL run (no GCL state)")
-    network = train.make_reward_network(config)
-    state_action = config.gcl.reward_input == "state_action"
-
-    def reward(obs, action):
-        return network.apply(state.gcl.params, jnp.concatenate([obs, action], -1) if state_action else obs)
+    reward = lambda obs, action: trainer.reward_fn(state.gcl.params, obs, action)  # noqa: E731
 
     demos, _ = trainer.demo_data().split()
     n = demos.obs.shape[2]
@@ -68,7 +63,8 @@ def main() -> None:
     m1, m2, m3 = config.gcl.demo_batch, config.gcl.background_batch, trainer.negative_batch
     log_alpha = np.asarray(gcl.pool_log_alpha(jnp.int32(filled), log_q.shape[0] - fixed, m1, m2, m3), np.float64)
     for temperature in args.temperatures:
-        log_w = -np.logaddexp.reduce(log_alpha[:, None] + log_q / temperature, axis=0)
+        log_w = np.asarray(gcl.pooled_log_weights(jnp.asarray(log_alpha), jnp.asarray(log_q / temperature)),
+                           np.float64)
         w_demo, w_background = log_w[:k], log_w[start:start + filled * n]
         # (with negatives, their M3 draws are left out of the share: demonstrations against background)
         terms_demo = np.log(m1 / (m1 + m2) / k) + w_demo + demo_return

@@ -99,10 +99,7 @@ class LearnedReward:
 
     def returns(self, obs: jax.Array, action: jax.Array, length: jax.Array | None = None) -> jax.Array:
         """R(tau) of every agent-trajectory of episodes [K, T, N, ...] -> [K, N] (all valid steps)."""
-        rewards = self(obs, action)                                    # [K, T, N]
-        if length is None:
-            return jnp.sum(rewards, axis=1)
-        return jax.vmap(trajectory_sum)(rewards, length)
+        return self.discounted_returns(obs, action, 1.0, length)
 
     def discounted_returns(self, obs: jax.Array, action: jax.Array, gamma, length: jax.Array | None = None
                            ) -> jax.Array:
@@ -324,6 +321,11 @@ def pool_log_alpha(filled: jax.Array, slots: int, demo_batch, background_batch, 
     return jnp.concatenate([jnp.stack(fixed), jnp.where(occupied, snapshot, -jnp.inf)])
 
 
+def pooled_log_weights(log_alpha: jax.Array, log_q: jax.Array) -> jax.Array:
+    """log w_j = -logsumexp_k(log alpha_k + log q_k(tau_j)) of columns [K, J] (already tempered)."""
+    return -jax.nn.logsumexp(log_alpha[:, None] + log_q, axis=0)
+
+
 def log_weights(log_q: jax.Array, batch: Batch, filled: jax.Array, demo_batch, background_batch,
                 pooling: str, temperature=1.0, negative_batch: int = 0) -> jax.Array:
     """log w_j = -logsumexp_k(log alpha_k + log q_k(tau_j) / temperature) for the M sampled
@@ -337,7 +339,7 @@ def log_weights(log_q: jax.Array, batch: Batch, filled: jax.Array, demo_batch, b
     fixed = 2 if negative_batch else 1
     if pooling == "full":
         log_alpha = pool_log_alpha(filled, log_q.shape[0] - fixed, demo_batch, background_batch, negative_batch)
-        return -jax.nn.logsumexp(log_alpha[:, None] + sampled, axis=0)
+        return pooled_log_weights(log_alpha, sampled)
     if pooling == "minibatch":
         m1, m2 = jnp.asarray(demo_batch, jnp.float32), jnp.asarray(background_batch, jnp.float32)
         m = m1 + m2 + negative_batch
