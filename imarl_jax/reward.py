@@ -5,7 +5,7 @@
     R = model.returns(obs, actions)                     # episodes [K, T, N, ...] -> returns [K, N]
 
     python -m imarl_jax.reward --run runs/NAME [--seed i] [--step S] --demos FILE.npz [FILE.npz ...]
-                               [--gamma G] [--out rewards.npz]
+                               [--gamma G] [--ablate mean|zero] [--out rewards.npz]
 
 The CLI reads any files in the demonstration format (`obs`, `actions`, optional `lengths`) and
 prints one JSON line per file with the per-agent returns under the learned reward, so one call
@@ -15,6 +15,12 @@ mix how long and how well); `--gamma` adds the discounted return from t = 0, whi
 policy trained with that discount compares (a behaviour can win the undiscounted return and lose
 the discounted one); `--out` (one file only) also saves the per-step rewards [K, T, N]. It works on
 the light export, so a run trained on a GPU can be evaluated on a CPU.
+
+`--ablate` asks what the reward pays for: each observation feature (and each action component
+of a state-action reward) in turn is replaced by its mean over the file's valid steps (`mean`: how
+much the reward uses the feature's variation within these episodes) or by zero (`zero`: what the
+feature's level is worth, e.g. a forward velocity), and the line gets the return per agent of
+every such copy and its change from the intact return.
 """
 
 from __future__ import annotations
@@ -34,6 +40,26 @@ def load(run_dir: str, seed: int = 0, step: int | None = None) -> gcl.LearnedRew
     return checkpoint.load_frozen_reward(run_dir, seed, step)
 
 
+def ablation(model: gcl.LearnedReward, obs: np.ndarray, actions: np.ndarray, lengths: np.ndarray,
+             mode: str) -> list[dict]:
+    """Mean return per agent with one input feature replaced at a time (by its mean over the valid
+    steps, or by zero), and its change from the intact return; observations first, then the
+    actions of a state-action reward."""
+    base = float(np.asarray(model.returns(obs, actions, lengths)).mean())
+    valid = np.arange(obs.shape[1])[None, :, None] < np.asarray(lengths)[:, None, None]   # [K, T, 1]
+    inputs = [("obs", obs)] + ([("action", actions)] if model.state_action else [])
+    rows = []
+    for name, x in inputs:
+        for d in range(x.shape[-1]):
+            value = x[..., d][np.broadcast_to(valid, x.shape[:-1])].mean() if mode == "mean" else 0.0
+            copy = np.array(x, copy=True)
+            copy[..., d] = value
+            ablated = (copy, actions) if name == "obs" else (obs, copy)
+            r = float(np.asarray(model.returns(*ablated, lengths)).mean())
+            rows.append({"feature": f"{name}[{d}]", "value": float(value), "return": r, "change": r - base})
+    return rows
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m imarl_jax.reward", description=__doc__.split("\n")[0])
     parser.add_argument("--run", required=True)
@@ -42,6 +68,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--demos", required=True, nargs="+", help="episodes in the demonstration file format")
     parser.add_argument("--gamma", type=float, default=None,
                         help="also print the discounted return sum_t gamma^t r_t from t = 0")
+    parser.add_argument("--ablate", choices=("mean", "zero"), default=None,
+                        help="also score each input feature replaced, in turn, by its mean over the valid steps or by 0")
     parser.add_argument("--out", default=None, help="save per-step rewards [seeds, K, T, N] to this .npz")
     args = parser.parse_args(argv)
     if args.out and len(args.demos) > 1:
@@ -64,6 +92,10 @@ def main(argv: Sequence[str] | None = None) -> None:
             extra["discounted_return_per_agent"] = [
                 float(np.asarray(model.discounted_returns(data.obs, data.actions, args.gamma, data.lengths)).mean())
                 for model in models]
+        if args.ablate is not None:
+            extra["ablation_mode"] = args.ablate
+            extra["ablation"] = [ablation(model, np.asarray(data.obs), np.asarray(data.actions), lengths, args.ablate)
+                                 for model in models]
         if args.out:
             np.savez(args.out, rewards=np.stack(per_step), returns=np.stack(per_agent))
         print(json.dumps({"run": args.run, "demos": path, "episodes": int(data.obs.shape[0]),

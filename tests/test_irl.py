@@ -130,6 +130,24 @@ def test_reward_cli_reports_returns(irl_run, capsys, tmp_path):
     np.testing.assert_allclose(line["reward_per_step"][0], per_step[np.broadcast_to(valid, per_step.shape)].mean(),
                                rtol=1e-5)
     assert line["mean_length"] == lengths.mean()
+    # --ablate mean: feature d is replaced by its mean over the valid steps only (the cut lengths),
+    # every other feature and the lengths left alone.
+    reward_lib.main(["--run", run_dir, "--seed", "0", "--ablate", "mean", "--demos", cut])
+    line = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    rows = line["ablation"][0]
+    assert line["ablation_mode"] == "mean" and [r["feature"] for r in rows] == [f"obs[{d}]" for d in
+                                                                                 range(data["obs"].shape[-1])]
+    model = reward_lib.load(run_dir, seed=0)
+    base = float(np.asarray(model.returns(data["obs"], data["actions"], lengths)).mean())
+    for d in (0, data["obs"].shape[-1] - 1):
+        mean = np.asarray(data["obs"], np.float64)[..., d][np.broadcast_to(valid, per_step.shape)].mean()
+        copy = np.array(data["obs"])
+        copy[..., d] = mean
+        expected = float(np.asarray(model.returns(copy, data["actions"], lengths)).mean())
+        assert rows[d]["value"] == pytest.approx(mean, rel=1e-5)
+        assert rows[d]["return"] == pytest.approx(expected, rel=1e-5, abs=1e-6)
+        assert rows[d]["change"] == pytest.approx(expected - base, rel=1e-4, abs=1e-6)
+    assert any(abs(r["change"]) > 1e-6 for r in rows)   # the reward uses its inputs
     with pytest.raises(SystemExit) as exit_info:
         reward_lib.main(["--run", run_dir, "--gamma", "1.5", "--demos", cut])
     assert exit_info.value.code == 2 and "--gamma" in capsys.readouterr().err
