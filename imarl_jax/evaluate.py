@@ -119,7 +119,7 @@ def summarise(traj: dict) -> dict:
     returns = (reward.mean(axis=-1) * alive).sum(axis=1)
     out = {"episodes": int(reward.shape[0]), "return_mean": float(returns.mean()),
            "return_std": float(returns.std()), "returns": returns.tolist(),
-           "length_mean": float(alive.sum(axis=1).mean())}
+           "length_mean": float(alive.sum(axis=1).mean()), "lengths": alive.sum(axis=1).tolist()}
     for key in swarm.ORDER_PARAMETERS + ACTION_DIAGNOSTICS:  # order parameters: swarm rollouts only
         if key in traj:
             per_episode = (np.asarray(traj[key]) * alive).sum(axis=1) / alive.sum(axis=1)
@@ -240,12 +240,13 @@ def evaluate_in_gymnasium(run_dir: str, gym_id: str, seed_index: int = 0, episod
 
     act = jax.jit(lambda obs, k: _act(trainer, params, scaler, obs[None].astype(jnp.float32), k, sample)[0][0])
     base, steps = jax.random.PRNGKey(key), iter(range(1 << 62))
-    returns = referee.gymnasium_returns(lambda o: np.asarray(act(o, jax.random.fold_in(base, next(steps)))),
+    returns, lengths = referee.gymnasium_returns(lambda o: np.asarray(act(o, jax.random.fold_in(base, next(steps)))),
                                         gym_id, episodes, seed=key)
     return {"run": run_dir, "seed": seeds[seed_index], **batch_label(run_dir, seed_index), "gymnasium": gym_id,
             "env_steps": int(np.asarray(export["env_steps"])[seed_index]), "episodes": episodes,
             "policy": "sample" if sample else "mean",
-            "return_mean": float(returns.mean()), "return_std": float(returns.std()), "returns": returns.tolist()}
+            "return_mean": float(returns.mean()), "return_std": float(returns.std()), "returns": returns.tolist(),
+            "length_mean": float(lengths.mean()), "lengths": lengths.tolist()}
 
 
 def main(argv: Sequence[str] | None = None) -> None:

@@ -77,17 +77,20 @@ def parity(env, steps: int = 100, seed: int = 0, action_scale: float = 0.5) -> d
             "first_termination": first}
 
 
-def gymnasium_returns(act: Callable[[np.ndarray], np.ndarray], gym_id: str, episodes: int, seed: int = 0) -> np.ndarray:
-    """Environment returns of `episodes` episodes of `act(obs) -> action` in Gymnasium itself
-    (v4 TimeLimit of 1000 steps, episodes end at termination as in Gymnasium)."""
+def gymnasium_returns(act: Callable[[np.ndarray], np.ndarray], gym_id: str, episodes: int, seed: int = 0
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """(returns, lengths) of `episodes` episodes of `act(obs) -> action` in Gymnasium itself (v4
+    TimeLimit of 1000 steps, episodes end at termination as in Gymnasium)."""
     env = make_gymnasium(gym_id)
-    returns = []
+    returns, lengths = [], []
     for i in range(episodes):
         obs, _ = env.reset(seed=seed + i)
-        total, done = 0.0, False
+        total, steps, done = 0.0, 0, False
         while not done:
             obs, reward, terminated, truncated, _ = env.step(np.asarray(act(obs), np.float64))
             total += float(reward)
+            steps += 1
             done = terminated or truncated
         returns.append(total)
-    return np.asarray(returns)
+        lengths.append(steps)
+    return np.asarray(returns), np.asarray(lengths)

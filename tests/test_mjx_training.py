@@ -33,3 +33,5 @@ def test_hopper_trains_records_demonstrations_and_is_refereed(tmp_path):
     assert d.obs.shape == (2, 50, 1, 11) and np.all(d.lengths <= 50)
     refereed = evaluate.evaluate_in_gymnasium(run_dir, "Hopper-v4", episodes=2)
     assert len(refereed["returns"]) == 2 and np.isfinite(refereed["return_mean"])
+    assert len(refereed["lengths"]) == 2 and 1 <= min(refereed["lengths"]) and max(refereed["lengths"]) < 1000  # it falls
+    assert refereed["length_mean"] == np.mean(refereed["lengths"])

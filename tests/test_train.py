@@ -453,3 +453,4 @@ def test_action_diagnostics_count_bounds_and_scale_std_by_the_half_width():
     out = evaluate.summarise(traj)
     np.testing.assert_allclose(out["action_at_bound"], [0.3, 0.3])
     assert out["policy_std_mean"] == 1.0
+    assert out["lengths"] == [2, 3] and out["length_mean"] == 2.5   # steps up to and including the first done
