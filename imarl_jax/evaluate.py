@@ -241,7 +241,7 @@ def evaluate_in_gymnasium(run_dir: str, gym_id: str, seed_index: int = 0, episod
     act = jax.jit(lambda obs, k: _act(trainer, params, scaler, obs[None].astype(jnp.float32), k, sample)[0][0])
     base, steps = jax.random.PRNGKey(key), iter(range(1 << 62))
     returns, lengths = referee.gymnasium_returns(lambda o: np.asarray(act(o, jax.random.fold_in(base, next(steps)))),
-                                        gym_id, episodes, seed=key)
+                                                 gym_id, episodes, seed=key)
     return {"run": run_dir, "seed": seeds[seed_index], **batch_label(run_dir, seed_index), "gymnasium": gym_id,
             "env_steps": int(np.asarray(export["env_steps"])[seed_index]), "episodes": episodes,
             "policy": "sample" if sample else "mean",
