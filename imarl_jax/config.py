@@ -147,6 +147,13 @@ class GclConfig:
     adam_b2: float = spec(0.999, low=0.0, high=1.0)
     adam_eps: float = spec(1e-8, low=0.0, low_open=True)
     refresh_chunk: int = spec(4096, low=1, doc="replay rows per chunk when replay rewards are re-evaluated")
+    bc_steps: int = spec(0, low=0, doc="Adam steps of behaviour cloning on the demonstrations before training: "
+                         "the policy and its observation scaling start there (not in SPEC 5; imarl_jax/bc.py); "
+                         "0: the box centre, as SPEC")
+    bc_batch: int = spec(256, low=1, doc="demonstrated agent steps per cloning step")
+    bc_learning_rate: float = spec(1e-3, low=0.0, low_open=True)
+    bc_fit_std: bool = spec(False, doc="fit the policy's std too (maximum likelihood); false: the mean only "
+                            "(least squares), the std stays vracer.initial_std for exploration")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -180,6 +187,8 @@ class Config:
                               "the squashed normal's mean lives before the tanh")
         if self.reward.init_policy and self.reward.from_run is None:
             raise ConfigError("reward.init_policy: needs reward.from (the run whose policy starts this one)")
+        if self.gcl.bc_steps and not self.gcl.enabled:
+            raise ConfigError("gcl.bc_steps: behaviour cloning needs gcl.enabled: true (its demonstrations)")
         if self.gcl.enabled and self.reward.from_run is not None:
             raise ConfigError("reward.from: a frozen learned reward needs gcl.enabled: false")
         if self.gcl.enabled:

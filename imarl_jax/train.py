@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from imarl_jax import distributions, gcl, networks, replay, vracer
+from imarl_jax import bc, distributions, gcl, networks, replay, vracer
 from imarl_jax.config import DEFAULT_CONFIG, Config, cli_main, load_config
 
 
@@ -150,8 +150,20 @@ class Trainer:
         return None if self.demos is None else jax.tree_util.tree_map(jnp.asarray, self.demos)
 
     # -- initial state
-    def init(self, key: jax.Array, hp: HParams | None = None) -> TrainState:
-        """A fresh training state; `hp` (default: the config's) seeds the ReF-ER state."""
+    @property
+    def clones_demos(self) -> bool:
+        """gcl.bc_steps: the policy and its observation scaling start from behaviour cloning."""
+        return self.learns_reward and self.config.gcl.bc_steps > 0
+
+    @property
+    def keeps_scaler(self) -> bool:
+        """The scaling is set at the start (a started or cloned policy learned with it), not fitted on replay."""
+        return self.initial_scaler is not None or self.clones_demos
+
+    def init(self, key: jax.Array, hp: HParams | None = None, demos: gcl.DemoData | None = None) -> TrainState:
+        """A fresh training state; `hp` (default: the config's) seeds the ReF-ER state. With
+        `gcl.bc_steps` the policy is cloned from `demos` (default: the trainer's, which a jit
+        would bake in as constants: `init_states` passes them as an argument)."""
         hp = self.hparams() if hp is None else hp
         env, cfg = self.env, self.config
         e = cfg.train.num_envs
@@ -162,6 +174,9 @@ class Trainer:
             params = self.initial_params
         scaler = self.initial_scaler or Scaler(mean=jnp.zeros((env.obs_dim,)), std=jnp.ones((env.obs_dim,)),
                                                fitted=jnp.bool_(False))
+        if self.clones_demos:
+            params, scaler = self._clone_demos(params, jax.random.fold_in(k_params, 2),
+                                               self.demo_data() if demos is None else demos)
         env_state, obs = jax.vmap(env.reset)(jax.random.split(k_env, e))
         mem = replay.init(cfg.replay.capacity, e, env.num_agents, env.obs_dim, env.act_dim, env.episode_length)
         zeros_e = jnp.zeros((e,), jnp.float32)
@@ -174,6 +189,14 @@ class Trainer:
                                     learned=zeros_e if self.uses_learned_reward else None),
             refer=vracer.ReferState.init(hp.vracer),
             scaler=scaler, key=key, env_steps=jnp.int32(0), metrics=self._zero_metrics(), gcl=gcl_state)
+
+    def _clone_demos(self, params, key: jax.Array, demos: gcl.DemoData):
+        g, p = self.config.gcl, self.policy
+        demonstrations, _ = demos.split()  # never the negatives
+        params, (mean, std), _ = bc.clone(self.network.apply, p.kind, p.low, p.high, params, demonstrations.obs,
+                                          demonstrations.action, demonstrations.length, key, g.bc_steps,
+                                          g.bc_batch, g.bc_learning_rate, fit_std=g.bc_fit_std)
+        return params, Scaler(mean=mean, std=std, fitted=jnp.bool_(True))
 
     def _init_gcl_state(self, key: jax.Array, policy_params) -> gcl.GCLState:
         env, demos = self.env, self.demos
@@ -341,7 +364,7 @@ class Trainer:
         first = (end >= starts) & ~learned  # replay reached start_size during this block
         # Two conds on one predicate: in one branch XLA copied the whole observation field twice
         # (the in-place rescaling loop, then the reward refresh loop; CPU HLO, 24 neighbours).
-        if self.initial_scaler is None:  # a started policy keeps the scaling it learned with
+        if not self.keeps_scaler:  # a started or cloned policy keeps the scaling it learned with
             state = jax.lax.cond(first, lambda s: self._fit_scaler(s, hp), lambda s: s, state)
         if self.learns_reward:
             state = jax.lax.cond(first, lambda s: self._start_gcl(s, hp, step, demos), lambda s: s, state)
@@ -659,7 +682,8 @@ def init_states(trainer: Trainer, seeds: Sequence[int], hp: HParams | None = Non
     keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
     hp = trainer.hparams() if hp is None else hp
     hp_axis = 0 if jax.tree_util.tree_leaves(hp)[0].shape[:1] == (len(seeds),) else None
-    return jax.jit(jax.vmap(trainer.init, in_axes=(0, hp_axis)))(keys, hp)
+    demos = trainer.demo_data() if trainer.clones_demos else None  # an argument, not constants in the program
+    return jax.jit(jax.vmap(trainer.init, in_axes=(0, hp_axis, None)))(keys, hp, demos)
 
 
 def batch_hparams(points: Sequence[HParams], num_seeds: int) -> HParams:

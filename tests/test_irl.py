@@ -260,11 +260,12 @@ def test_init_policy_starts_from_the_source_policy_and_keeps_its_scaling(irl_run
 def test_negatives_and_the_reward_encoder_train_end_to_end(irl_run, tmp_path):
     """gcl.negatives (here the demonstrations again, standing in for another behaviour's episodes)
     get a controller of their own, cache rows and a logged return; the reward sees neighbours
-    through the shared encoder; three Adam steps per reward update."""
+    through the shared encoder; three Adam steps per reward update. The policy starts from
+    behaviour cloning (gcl.bc_steps) with the demonstrations' scaling, kept for the run."""
     config, _, _ = irl_run
     overrides = [*TINY_IRL, f"gcl.demos={config.gcl.demos}", f"gcl.negatives={config.gcl.demos}",
                  "gcl.negative_batch=3", "networks.reward_encoder=neighbours", "gcl.reward_steps=3",
-                 "train.total_steps=80", "train.checkpoint_every=80"]
+                 "gcl.bc_steps=20", "train.total_steps=80", "train.checkpoint_every=80"]
     negative_config = cfg.from_dict(cfg.apply_overrides({}, overrides))
     runner.run(negative_config, str(tmp_path / "run"), num_seeds=1, progress=False, echo=lambda *a: None)
     rows = [json.loads(line) for line in open(tmp_path / "run" / "metrics.jsonl")]
@@ -282,6 +283,19 @@ def test_negatives_and_the_reward_encoder_train_end_to_end(irl_run, tmp_path):
     np.testing.assert_allclose(s.gcl.negative_controller.weights, s.gcl.controller.weights, rtol=1e-4, atol=1e-5)
     row = gcl.demo_columns(trainer._controller_fn(s.gcl.negative_controller), demos, s.scaler.apply)
     np.testing.assert_allclose(s.gcl.log_q[1, :demos.num_trajectories], row, rtol=1e-4, atol=1e-3)
+    # The scaling is the demonstrations' (never the negatives'), not refitted on replay.
+    garbage = dataclasses.replace(demos, obs=demos.obs.at[k:].set(1e3))
+    params, scaler = trainer._clone_demos(s.policy_params, jax.random.PRNGKey(0), garbage)
+    valid = np.concatenate([np.asarray(demos.obs[i, :demos.length[i]]).reshape(-1, demos.obs.shape[-1])
+                            for i in range(k)]).astype(np.float64)
+    np.testing.assert_allclose(scaler.mean, valid.mean(0), rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(s.scaler.mean, valid.mean(0), rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(s.scaler.std, np.where(valid.std(0) < 1e-6, 1.0, valid.std(0)), rtol=1e-4, atol=1e-4)
+    plain = train.make_train(cfg.from_dict(cfg.apply_overrides({}, [*overrides, "gcl.bc_steps=0"]))).init(
+        jax.random.PRNGKey(0))
+    cloned = trainer.init(jax.random.PRNGKey(0))
+    assert not np.array_equal(cloned.policy_params["params"]["Dense_0"]["kernel"],
+                              plain.policy_params["params"]["Dense_0"]["kernel"])
     missing = cfg.from_dict(cfg.apply_overrides({}, [*overrides[:-4], f"gcl.negatives={tmp_path / 'none.npz'}"]))
     with pytest.raises(demos_lib.DemoFileError, match="gcl.negatives: .*none.npz not found"):
         train.make_train(missing)
@@ -364,6 +378,8 @@ def test_gcl_config_errors(tmp_path):
         cfg.from_dict(cfg.apply_overrides({}, ["gcl.enabled=true", f"reward.from={tmp_path}"]))
     with pytest.raises(cfg.ConfigError, match="not a run directory"):
         train.make_train(cfg.from_dict(cfg.apply_overrides({}, [*TINY_IRL[:4], f"reward.from={tmp_path}"])))
+    with pytest.raises(cfg.ConfigError, match="gcl.bc_steps: behaviour cloning needs gcl.enabled"):
+        cfg.from_dict(cfg.apply_overrides({}, ["gcl.bc_steps=10"]))
     bad = tmp_path / "demos.npz"
     np.savez(bad, obs=np.zeros((1, 3, 4, 5), np.float32))
     with pytest.raises(demos_lib.DemoFileError, match="demos.npz"):
