@@ -291,6 +291,59 @@ def insert(state: GCLState, obs: jax.Array, action: jax.Array, length: jax.Array
     return state.replace(background=bg, log_q=log_q)
 
 
+def insert_many(state: GCLState, obs: jax.Array, action: jax.Array, length: jax.Array, snapshot, step: jax.Array,
+                log_prob_fn: Callable, controller_fns: Sequence[Callable], demos: DemoData, rescale: Callable,
+                valid: jax.Array) -> GCLState:
+    """Insert the valid ones of M <= S episodes (obs [M, T, N, D] rescaled, oldest first), all with
+    the same policy `snapshot`: the cache of M `insert` calls in a row, at a fraction of the cost.
+
+    Why: every new slot's row is the one snapshot on every trajectory, so it is computed once, not
+    M times, and the new trajectories' columns in the new rows are entries of that row; only the
+    surviving older snapshots are evaluated on the new trajectories. Seeding 512 slots of Walker2d
+    (612 trajectories of 1,000 steps) took about 580 M policy log-densities one insert at a time,
+    half an hour on a CPU core; here 0.6 M. Rows of unoccupied slots are left as they are (their
+    pool weight is zero, and a later insert rewrites the whole row)."""
+    bg = state.background
+    s, m, n = bg.slots, obs.shape[0], obs.shape[2]
+    if m > s:
+        raise ValueError(f"insert_many: {m} episodes for a background set of {s} slots")
+    fixed = len(controller_fns)
+    valid = jnp.asarray(valid, bool)
+    count = jnp.sum(valid.astype(jnp.int32))
+    slot = (bg.cursor + jnp.cumsum(valid.astype(jnp.int32)) - 1) % s
+    target = jnp.where(valid, slot, s)   # out of range: dropped
+    put = lambda array, value: array.at[target].set(value, mode="drop")  # noqa: E731
+    survivors = jnp.minimum(bg.filled, s - count)   # older occupied slots that keep their episode
+    bg = bg.replace(obs=put(bg.obs, obs), action=put(bg.action, action), length=put(bg.length, length),
+                    snapshots=jax.tree_util.tree_map(lambda a, p: put(a, jnp.broadcast_to(p, (m,) + p.shape)),
+                                                     bg.snapshots, snapshot),
+                    cursor=(bg.cursor + count) % s, filled=jnp.minimum(bg.filled + count, s),
+                    last_insert_step=jnp.where(count > 0, jnp.asarray(step, jnp.int32), bg.last_insert_step))
+    snapshot_fn = lambda o, a: log_prob_fn(snapshot, o, a)  # noqa: E731
+    # The new rows: the snapshot on the demonstrations and on every slot's (new) contents.
+    row_demo = demo_columns(snapshot_fn, demos, rescale)
+    def slot_row(i, rows):
+        return rows.at[i].set(episode_log_q(snapshot_fn, bg.obs[i], bg.action[i], bg.length[i]))
+    row_background = jax.lax.fori_loop(0, s, slot_row, jnp.zeros((s, n), row_demo.dtype))
+    row = jnp.concatenate([row_demo, row_background.reshape(-1)])
+    log_q = state.log_q.at[jnp.where(valid, fixed + slot, fixed + s)].set(
+        jnp.broadcast_to(row, (m,) + row.shape), mode="drop")
+    # The new columns: the controllers' rows, then every surviving older snapshot's row, on the
+    # new trajectories (episode i's N columns start at num_trajectories + slot_i N).
+    columns = demos.num_trajectories + slot[:, None] * n + jnp.arange(n)[None, :]            # [M, N]
+    columns = jnp.where(valid[:, None], columns, log_q.shape[1])
+    on_new = lambda fn: jax.vmap(lambda o, a, l: episode_log_q(fn, o, a, l))(obs, action, length)  # noqa: E731
+    for c, fn in enumerate(controller_fns):
+        log_q = log_q.at[c, columns].set(on_new(fn), mode="drop")
+
+    def survivor(i, log_q):
+        old = (bg.cursor - count - survivors + i) % s   # the newest `survivors` slots before this insert
+        params = jax.tree_util.tree_map(lambda p: p[old], bg.snapshots)
+        return log_q.at[fixed + old, columns].set(on_new(lambda o, a: log_prob_fn(params, o, a)), mode="drop")
+    log_q = jax.lax.fori_loop(0, survivors, survivor, log_q)
+    return state.replace(background=bg, log_q=log_q)
+
+
 def full_log_q(log_prob_fn: Callable, controller_fns: Sequence[Callable], background: BackgroundSet,
                demos: DemoData, rescale: Callable) -> jax.Array:
     """The whole cache from scratch: O(pool^2), for tests and for checking the incremental one."""

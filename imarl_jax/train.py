@@ -444,6 +444,18 @@ class Trainer:
                                             self._policy_log_prob, controller_fns, demos, self._rescale(state),
                                             valid=episodes.valid[i]))
 
+    def _insert_episodes(self, state: TrainState, episodes: replay.Episodes, step, demos) -> TrainState:
+        """Background insert of every found episode (oldest first), all with the current policy as
+        their snapshot: one row of log-densities for all of them (`gcl.insert_many`)."""
+        t = self.env.episode_length
+        oldest_first = jax.tree_util.tree_map(lambda x: x[::-1], episodes)
+        obs, action = jax.vmap(lambda start, env: replay.episode_steps(state.replay, start, env, t))(
+            oldest_first.start, oldest_first.env)
+        controller_fns = tuple(self._controller_fn(c) for c in state.gcl.controllers)
+        return state.replace(gcl=gcl.insert_many(state.gcl, obs, action, oldest_first.length, state.policy_params,
+                                                 step, self._policy_log_prob, controller_fns, demos,
+                                                 self._rescale(state), valid=oldest_first.valid))
+
     def _start_gcl(self, state: TrainState, hp: HParams, step, demos: gcl.DemoData) -> TrainState:
         """Once replay is ready (scaler fitted): fit the controller on the rescaled demonstrations
         (and one on the negatives), seed the background set with the newest episodes in replay,
@@ -466,11 +478,9 @@ class Trainer:
             columns = gcl.demo_columns(self._controller_fn(controller), demos, rescale)
             log_q = log_q.at[row, :columns.shape[0]].set(columns)
         state = state.replace(gcl=g.replace(log_q=log_q))
-        slots = self.background_slots
-        episodes = replay.finished_episodes(state.replay, slots)
         # Oldest of the found episodes first, so that the FIFO later evicts the oldest.
-        state = jax.lax.fori_loop(0, slots, lambda j, s: self._insert_episode(s, episodes, slots - 1 - j, step, demos),
-                                  state)
+        state = self._insert_episodes(state, replay.finished_episodes(state.replay, self.background_slots), step,
+                                      demos)
         return self._refresh_rewards(state, hp)
 
     def _refresh_rewards(self, state: TrainState, hp: HParams) -> TrainState:
@@ -499,9 +509,8 @@ class Trainer:
         newest = newest.replace(valid=fresh)
         if inserts == 1:
             state = self._insert_episode(state, newest, 0, step, demos)
-        else:  # oldest first, so that the FIFO evicts the oldest; O(inserts x pool x T) per reward update
-            state = jax.lax.fori_loop(0, inserts, lambda j, s: self._insert_episode(s, newest, inserts - 1 - j, step,
-                                                                                      demos), state)
+        else:  # oldest first, so that the FIFO evicts the oldest; O((pool + inserts x slots) x T)
+            state = self._insert_episodes(state, newest, step, demos)
 
         def one_step(g, k):
             return gcl.update(g, k, hp.gcl, self.reward_fn, self.reward_optimizer, demos, self._rescale(state),

@@ -132,6 +132,50 @@ def test_cache_after_many_fifo_inserts_equals_recomputation():
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+def test_insert_many_equals_one_insert_after_another():
+    """The seeding of the background set and `gcl.background_inserts > 1` insert M episodes with one
+    policy snapshot at once: the same set and, on every occupied slot's row, the same cache as M
+    inserts in a row (empty, partly filled and wrapped sets; episodes not found skipped)."""
+    net = _network()
+    demos = _demos(jax.random.PRNGKey(20))
+    slots, m = 5, 5
+    k_p, k_o, k_a, k_l = jax.random.split(jax.random.PRNGKey(23), 4)
+    snapshot = net.init(k_p, jnp.zeros((D,)))
+    obs = jax.random.normal(k_o, (m, T, N, D))
+    action = jnp.clip(0.8 * jax.random.normal(k_a, (m, T, N, A)), LOW, HIGH)
+    length = jax.random.randint(k_l, (m,), 1, T + 1)
+    log_prob = _log_prob_fn(net)
+    empty = _empty_state(net, net.init(jax.random.PRNGKey(21), jnp.zeros((D,))), demos, slots)
+    controller_fn = gcl.controller_log_prob(empty.controller, KIND, LOW, HIGH)
+    args = (log_prob, (controller_fn,), demos, lambda x: x)
+    one = jax.jit(lambda st, o, a, l, p, ok: gcl.insert(st, o, a, l, p, jnp.int32(50), *args, valid=ok))
+    at_once = jax.jit(lambda st, ok: gcl.insert_many(st, obs, action, length, snapshot, jnp.int32(50), *args,
+                                                     valid=ok))
+    full_log_q = jax.jit(lambda bg: gcl.full_log_q(log_prob, (controller_fn,), bg, demos, lambda x: x))
+    row0 = gcl.demo_columns(controller_fn, demos, lambda x: x)
+    empty = empty.replace(log_q=empty.log_q.at[0, :row0.shape[0]].set(row0))
+    prefills = [net.init(jax.random.PRNGKey(30 + i), jnp.zeros((D,))) for i in range(7)]
+    for prefill, valid in [(0, [1, 1, 1, 1, 1]), (0, [0, 1, 1, 0, 1]), (2, [1, 0, 0, 1, 0]), (2, [1, 1, 0, 1, 1]),
+                           (7, [1, 0, 1, 1, 0]), (7, [0, 0, 0, 0, 0])]:
+        state = empty
+        for i in range(prefill):  # older episodes, each with a snapshot of its own
+            state = one(state, obs[i % m] + 1.0, action[::-1][i % m], jnp.int32(1 + i % T), prefills[i], True)
+        ok = jnp.asarray(valid, bool)
+        one_by_one = state
+        for i in range(m):
+            one_by_one = one(one_by_one, obs[i], action[i], length[i], snapshot, ok[i])
+        many = at_once(state, ok)
+        for a, b in zip(jax.tree_util.tree_leaves(many.background), jax.tree_util.tree_leaves(one_by_one.background)):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        occupied = np.arange(slots) < int(many.background.filled)
+        rows = np.concatenate([[True], occupied])
+        np.testing.assert_allclose(many.log_q[rows], one_by_one.log_q[rows], rtol=1e-6, atol=1e-5)
+        full = np.asarray(full_log_q(many.background))
+        columns = np.concatenate([np.ones(demos.num_trajectories, bool), np.repeat(occupied, N)])
+        np.testing.assert_allclose(np.asarray(many.log_q)[rows][:, columns], full[rows][:, columns],
+                                   rtol=1e-5, atol=1e-4)
+
+
 def test_trajectory_log_q_and_return_use_all_steps():
     """T = 100 > 32: the reference summed only the first 32 steps of a trajectory."""
     per_step = jnp.ones((100, 3))
