@@ -463,8 +463,7 @@ class Trainer:
         rescale = self._rescale(state)
 
         def fit(part: gcl.DemoData) -> gcl.Controller:
-            t = part.obs.shape[1]
-            mask = jnp.broadcast_to((jnp.arange(t)[None, :] < part.length[:, None])[:, :, None], part.obs.shape[:3])
+            mask = bc.valid_mask(part.length, part.obs)
             d, a = part.obs.shape[-1], part.action.shape[-1]
             k = part.obs.shape[0]  # one chunk per episode, rescaled chunk by chunk
             return gcl.fit_controller(part.obs.reshape(k, -1, d), part.action.reshape(k, -1, a),
