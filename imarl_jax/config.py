@@ -127,6 +127,9 @@ class GclConfig:
                                     "none: it learns to the end")
     reward_steps: int = spec(1, low=1, doc="Adam steps per reward update, each on a fresh minibatch "
                              "(SPEC 5: 1)")
+    warmup_steps: int = spec(0, low=0, doc="Adam steps of the reward when GCL starts (replay at start_size, the "
+                             "background set just seeded), before the policy first learns from it: the policy does "
+                             "not chase an untrained reward (not in SPEC 5); 0: none, as SPEC")
     demo_batch: int = spec(16, low=1, doc="M1 demonstration trajectories per reward update")
     background_batch: int = spec(16, low=1, doc="M2 background trajectories per reward update")
     background_size: int = spec(512, low=1, doc="per-agent trajectories kept; held as size // N episodes")

@@ -480,7 +480,22 @@ class Trainer:
         # Oldest of the found episodes first, so that the FIFO later evicts the oldest.
         state = self._insert_episodes(state, replay.finished_episodes(state.replay, self.background_slots), step,
                                       demos)
+        if self.config.gcl.warmup_steps:  # static: without it the key stream of earlier runs is unchanged
+            key, k_warmup = jax.random.split(state.key)
+            state = state.replace(key=key, gcl=self._warm_up_reward(state, hp, k_warmup, demos))
         return self._refresh_rewards(state, hp)
+
+    def _warm_up_reward(self, state: TrainState, hp: HParams, key: jax.Array, demos) -> gcl.GCLState:
+        """`gcl.warmup_steps` reward steps on the just seeded background set, each on a fresh
+        minibatch (O(minibatch) each); not counted in the reward metrics."""
+        cfg = self.config.gcl
+        rescale = self._rescale(state)
+
+        def one_step(g, k):
+            g, _ = gcl.update(g, k, hp.gcl, self.reward_fn, self.reward_optimizer, demos, rescale,
+                              cfg.demo_batch, cfg.background_batch, cfg.pooling, self.negative_batch)
+            return g, None
+        return jax.lax.scan(one_step, state.gcl, jax.random.split(key, cfg.warmup_steps))[0]
 
     def _refresh_rewards(self, state: TrainState, hp: HParams) -> TrainState:
         """Every replay reward (all entries, all agents) from the current reward network, then the

@@ -348,6 +348,44 @@ def test_background_inserts_puts_the_newest_episodes_in_oldest_first_and_keeps_t
         cfg.from_dict(cfg.apply_overrides({}, [*TINY_IRL, "gcl.background_inserts=4"]))  # 12 // 4 fish = 3 slots
 
 
+def test_reward_warmup_trains_the_reward_before_replay_rewards_are_set(irl_run):
+    """`gcl.warmup_steps`: K reward steps on fresh minibatches when GCL starts, after the background
+    set is seeded and before the replay rewards the policy first learns from are computed."""
+    config, run_dir, _ = irl_run
+    _, states, _ = checkpoint.restore(run_dir)
+    state = jax.tree_util.tree_map(lambda x: x[0], states)
+    step = jnp.int32(config.train.total_steps // config.train.num_envs - 1)
+    with_warmup = lambda k: train.make_train(dataclasses.replace(  # noqa: E731
+        config, gcl=dataclasses.replace(config.gcl, warmup_steps=k)))
+    plain_trainer, warm_trainer = with_warmup(0), with_warmup(30)
+    demos, hp = plain_trainer.demo_data(), plain_trainer.hparams()
+    plain = plain_trainer._start_gcl(state, hp, step, demos)
+    warm = warm_trainer._start_gcl(state, hp, step, demos)
+
+    key, k_warmup = jax.random.split(state.key)
+    step_from = jax.jit(lambda g, k: gcl.update(  # noqa: E731  (stats: those of the params before the step)
+        g, k, hp.gcl, plain_trainer.reward_fn, plain_trainer.reward_optimizer, demos, plain_trainer._rescale(plain),
+        config.gcl.demo_batch, config.gcl.background_batch, config.gcl.pooling))
+    g = plain.gcl
+    for k in jax.random.split(k_warmup, 30):
+        g, _ = step_from(g, k)
+    for a, b in zip(jax.tree_util.tree_leaves(warm.gcl.params), jax.tree_util.tree_leaves(g.params)):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(warm.key, key)
+    np.testing.assert_array_equal(plain.key, state.key)  # no warm-up: the key stream of earlier runs
+    # Replay rewards come from the warmed reward (refreshed after the warm-up, not before).
+    expected = plain_trainer._refresh_rewards(plain.replace(gcl=g), hp)
+    np.testing.assert_allclose(warm.replay.reward, expected.replay.reward, rtol=1e-5, atol=1e-6)
+    assert not np.allclose(warm.replay.reward, plain.replay.reward)
+    assert int(warm.metrics.reward_updates) == int(plain.metrics.reward_updates)  # not a periodic update
+    # The objective on the seeded set climbs: the same 64 minibatches, before and after.
+    objective = lambda params: np.mean([float(step_from(plain.gcl.replace(params=params), k)[1]["objective"])  # noqa: E731
+                                        for k in jax.random.split(jax.random.PRNGKey(7), 64)])
+    assert objective(warm.gcl.params) > objective(plain.gcl.params)
+    with pytest.raises(cfg.ConfigError, match="gcl.warmup_steps"):
+        cfg.from_dict(cfg.apply_overrides({}, [*TINY_IRL, "gcl.warmup_steps=-1"]))
+
+
 def test_reward_scale_multiplies_what_replay_stores_and_leaves_the_returns_unscaled(irl_run):
     """`vracer.reward_scale` (RESULTS session 27): the policy trains on c x the learned reward, in
     the inserted step and in every refreshed one; the learned-return metric stays the reward's own."""
