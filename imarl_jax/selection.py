@@ -2,15 +2,21 @@
 
     python -m imarl_jax.selection --rewards runs/irl [runs/irl2 ...] --candidates runs/A runs/B ...
                                   [--episodes K] [--key 12345]
+    python -m imarl_jax.selection --rewards runs/irl --candidates runs/irl@640000 runs/irl@704000 runs/irl
+
+`RUN@STEP` (either list) reads that checkpoint of the run instead of its latest state: a run whose
+policy rises and falls (RESULTS session 33's Walker2d) can be judged checkpoint by checkpoint.
 
 Every seed of every `--candidates` run is rolled out (policy mean, K episodes, the same episode
 keys for all) and its episodes are scored under every seed's learned reward of the `--rewards`
 runs (the jury; a reward present twice, e.g. an IRL run and its `gcl.freeze_after` continuation,
-sits once). Rewards differ in scale and offset, so each juror's scores become
+sits once; a run's jurors are named RUN#SEED, or RUN@STEP#SEED). Rewards differ in scale and offset, so each juror's scores become
 z = (R(policy) - R(demonstrations)) / (spread of R over the candidates), R being the return per
 agent-trajectory; a candidate's `jury_score` is its mean z. Candidates trained on the same learned
 reward (an IRL policy and the fresh or continued policies on its frozen reward, matched by the
-reward's parameters) form a group, and each group's pick is its highest `jury_score`.
+reward's parameters) form a group, and each group's pick is its highest `jury_score`. An IRL
+policy at an earlier checkpoint trained on an earlier state of its own reward: it joins the group of
+its run and seed (RUN#SEED), so the checkpoints of one IRL seed compete with each other.
 
 Why a jury and not each policy's own reward (`evaluate`'s `learned_return_mean`): one reward can
 score the demonstrations, a mill and a school alike (RESULTS, session 24: the testbed's seed 12),
@@ -45,15 +51,24 @@ def reward_fingerprint(model) -> str:
     return h.hexdigest()[:12]
 
 
+def parse_run(spec: str) -> tuple[str, int | None]:
+    """RUN or RUN@STEP -> (run directory, checkpoint step or None for the latest state)."""
+    run, at, step = spec.rpartition("@")
+    if at and step.isdigit():
+        return run, int(step)
+    return spec, None
+
+
 def load_jury(reward_runs: Sequence[str]) -> list[dict]:
-    """Every seed's learned reward of the runs, duplicates (same parameters) once, each with the
-    demonstrations its run learned from."""
+    """Every seed's learned reward of the runs (RUN or RUN@STEP), duplicates (same parameters)
+    once, each with the demonstrations its run learned from."""
     from imarl_jax import checkpoint, demos as demos_lib
 
     jury, seen = [], set()
-    for run in reward_runs:
+    for spec in reward_runs:
+        run, step = parse_run(spec)
         try:
-            source, export = checkpoint.load_source(run)
+            source, export = checkpoint.load_source(run, step=step)
         except ConfigError as error:  # its messages name reward.from, the key of a transfer
             raise ConfigError("--rewards: " + str(error).removeprefix("reward.from: ")) from None
         if not os.path.exists(source.gcl.demos):
@@ -65,7 +80,7 @@ def load_jury(reward_runs: Sequence[str]) -> list[dict]:
             if mark in seen:
                 continue
             seen.add(mark)
-            jury.append({"run": run, "seed": seed, "model": model, "fingerprint": mark,
+            jury.append({"run": spec, "seed": seed, "model": model, "fingerprint": mark,
                          "demo_return": agent_return(model, demos.obs, demos.actions, demos.lengths)})
     return jury
 
@@ -88,15 +103,17 @@ class Candidate:
     actions: np.ndarray   # [K, T, N, A]
     lengths: np.ndarray   # [K] steps before the first termination
     trained_on: str | None  # fingerprint of the learned reward it trained on (None: the environment's)
+    lineage: str | None = None  # RUN#SEED of an IRL policy: its own reward, whatever the checkpoint
 
 
-def candidate_episodes(run: str, episodes: int, key: int) -> list[Candidate]:
-    """Every seed's policy of a run, rolled out in one vmapped program."""
+def candidate_episodes(spec: str, episodes: int, key: int) -> list[Candidate]:
+    """Every seed's policy of a run (RUN or RUN@STEP), rolled out in one vmapped program."""
     from imarl_jax import evaluate
 
+    run, step = parse_run(spec)
     config = load_config(os.path.join(run, "config.yaml"))
-    indices = list(range(evaluate.seed_count(run)))
-    trainer, params, scaler, seeds, export = evaluate.load_policies(run, indices)
+    indices = list(range(evaluate.seed_count(run, step)))
+    trainer, params, scaler, seeds, export = evaluate.load_policies(run, indices, step=step)
     reward, per_seed = evaluate.learned_reward_of(run, trainer, export, indices)
     rollout = jax.vmap(evaluate.make_rollout(trainer, episodes, record=True), in_axes=(0, 0, None))
     trajs = jax.device_get(jax.jit(rollout)(params, scaler, jax.random.PRNGKey(key)))
@@ -105,17 +122,19 @@ def candidate_episodes(run: str, episodes: int, key: int) -> list[Candidate]:
         traj = jax.tree_util.tree_map(lambda x: x[j], trajs)
         alive = evaluate.alive_steps(traj["done"])
         summary = evaluate.summarise(traj)
-        report = {"run": run, "seed": seeds[i], "env_steps": int(np.asarray(export["env_steps"])[i]),
+        report = {"run": spec, "seed": seeds[i], "env_steps": int(np.asarray(export["env_steps"])[i]),
                   "return_mean": summary["return_mean"]}
         if "rotation_mean" in summary:
             report["rotation_mean"] = summary["rotation_mean"]
-        trained_on = None
+        trained_on = lineage = None
         if reward is not None:
             model = jax.tree_util.tree_map(lambda x: x[j], reward) if per_seed else reward
             trained_on = reward_fingerprint(model)
         elif config.gcl.enabled or config.reward.from_run is not None:
             trained_on = f"unavailable:{config.reward.from_run}"
-        out.append(Candidate(report, traj["obs"], traj["action"], alive.sum(axis=1), trained_on))
+        if config.gcl.enabled:
+            lineage = f"{run}#{seeds[i]}"
+        out.append(Candidate(report, traj["obs"], traj["action"], alive.sum(axis=1), trained_on, lineage))
     return out
 
 
@@ -134,13 +153,16 @@ def select(reward_runs: Sequence[str], candidate_runs: Sequence[str], episodes: 
     candidates = [c for run in candidate_runs for c in candidate_episodes(run, episodes, key)]
     if len(candidates) < 2:
         raise ConfigError("--candidates: need at least two policies to choose between")
-    label = {m["fingerprint"]: f"{m['run']}#{m['seed']}" for m in jury}
+    # Groups are named after the juror's run and seed without its step, so that a transfer onto a
+    # frozen reward and the IRL checkpoints of the same seed meet in one group.
+    label = {m["fingerprint"]: f"{parse_run(m['run'])[0]}#{m['seed']}" for m in jury}
     returns = np.asarray([[agent_return(m["model"], c.obs, c.actions, c.lengths) for c in candidates]
                           for m in jury])
     scores = jury_scores(returns, [m["demo_return"] for m in jury])
     reports = []
     for c, candidate in enumerate(candidates):
-        reports.append({**candidate.report, "trained_on": label.get(candidate.trained_on, candidate.trained_on),
+        group = label.get(candidate.trained_on) or candidate.lineage or candidate.trained_on
+        reports.append({**candidate.report, "trained_on": group,
                         "jury_score": float(scores[c]),
                         "learned_returns": {f"{m['run']}#{m['seed']}": float(returns[k, c]) for k, m in enumerate(jury)}})
     groups: dict = {}
@@ -156,14 +178,16 @@ def select(reward_runs: Sequence[str], candidate_runs: Sequence[str], episodes: 
 
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m imarl_jax.selection", description=__doc__.split("\n")[0])
-    parser.add_argument("--rewards", required=True, nargs="+", help="runs whose every seed's learned reward judges")
-    parser.add_argument("--candidates", required=True, nargs="+", help="runs whose every seed's policy is judged")
+    parser.add_argument("--rewards", required=True, nargs="+",
+                        help="runs (RUN or RUN@STEP) whose every seed's learned reward judges")
+    parser.add_argument("--candidates", required=True, nargs="+",
+                        help="runs (RUN or RUN@STEP) whose every seed's policy is judged")
     parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument("--key", type=int, default=12345, help="random key of the rollouts (as evaluate's)")
     args = parser.parse_args(argv)
     if args.episodes < 1:
         raise ConfigError(f"--episodes: must be at least 1, got {args.episodes}")
-    for run in [*args.rewards, *args.candidates]:
+    for run in [parse_run(spec)[0] for spec in [*args.rewards, *args.candidates]]:
         if not os.path.exists(os.path.join(run, "config.yaml")):
             raise ConfigError(f"{run}: not a run directory (no config.yaml)")
     reports, picks = select(args.rewards, args.candidates, args.episodes, args.key)

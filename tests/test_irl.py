@@ -510,6 +510,25 @@ def test_selection_scores_every_policy_under_every_seed_reward_and_picks_per_rew
     selection.main(["--rewards", run_dir, "--candidates", run_dir, "--episodes", "2"])
     lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
     assert len(lines) == 4 and lines[-1]["group"] == jurors[1]
+    # RUN@STEP: an earlier checkpoint of each IRL seed joins its seed's group (it trained on an
+    # earlier state of that reward), scored as that checkpoint's policy rolled out.
+    early = checkpoint.steps(run_dir)[0]
+    assert early < config.train.total_steps
+    reports, picks = selection.select([run_dir], [f"{run_dir}@{early}", run_dir], episodes=2)
+    assert [(r["run"], r["seed"]) for r in reports] == [(f"{run_dir}@{early}", 0), (f"{run_dir}@{early}", 1),
+                                                         (run_dir, 0), (run_dir, 1)]
+    assert [r["trained_on"] for r in reports] == [*jurors, *jurors]
+    assert [p["candidates"] for p in picks] == [2, 2]
+    assert reports[0]["env_steps"] == early
+    model = reward_lib.load(run_dir, seed=0)
+    trainer, params, scaler, _, _ = evaluate.load_policy(run_dir, 0, step=early)
+    traj = evaluate.rollout_policy(trainer, params, scaler, jax.random.PRNGKey(12345), 2, record=True)
+    np.testing.assert_allclose(reports[0]["learned_returns"][jurors[0]],
+                               np.asarray(model.returns(traj["obs"], traj["action"]), np.float64).mean(), rtol=1e-5)
+    reports, _ = selection.select([f"{run_dir}@{early}"], [run_dir], episodes=1)  # an earlier reward judges
+    assert set(reports[0]["learned_returns"]) == {f"{run_dir}@{early}#0", f"{run_dir}@{early}#1"}
+    with pytest.raises(cfg.ConfigError, match="no checkpoint at step 7"):
+        selection.select([f"{run_dir}@7"], [run_dir], episodes=1)
     with pytest.raises(cfg.ConfigError, match="--rewards: .*transfer did not learn a reward"):
         selection.select([str(tmp_path / "transfer")], [run_dir], episodes=1)
     with pytest.raises(cfg.ConfigError, match="at least two policies"):
