@@ -7,14 +7,14 @@
 `RUN@STEP` (either list) reads that checkpoint of the run instead of its latest state: a run whose
 policy rises and falls (RESULTS session 33's Walker2d) can be judged checkpoint by checkpoint.
 
-Every seed of every `--candidates` run is rolled out (policy mean, K episodes, the same episode
-keys for all) and its episodes are scored under every seed's learned reward of the `--rewards`
-runs (the jury; a reward present twice, e.g. an IRL run and its `gcl.freeze_after` continuation,
-sits once; jurors are named RUN#SEED or RUN@STEP#SEED). Rewards differ in scale and offset, so
-each juror's scores become z = (R(policy) - R(demonstrations)) / (spread of R over the candidates),
-R being the return per agent-trajectory; a candidate's `jury_score` is its mean z. Candidates trained on the same learned
-reward (an IRL policy and the fresh or continued policies on its frozen reward, matched by the
-reward's parameters) form a group, and each group's pick is its highest `jury_score`. An IRL
+Every seed of every `--candidates` run is rolled out (policy mean, K episodes, the same episode keys
+for all) and its episodes are scored under every seed's learned reward of the `--rewards` runs (the
+jury; a reward present twice, e.g. an IRL run and its `gcl.freeze_after` continuation, sits once;
+jurors are named RUN#SEED or RUN@STEP#SEED). Rewards differ in scale and offset, so each juror's
+scores become z = (R(policy) - R(demonstrations)) / (spread of R over the candidates), R being the
+return per agent-trajectory; a candidate's `jury_score` is its mean z. Candidates trained on the
+same learned reward (an IRL policy and the fresh or continued policies on its frozen reward, matched
+by the reward's parameters) form a group, and each group's pick is its highest `jury_score`. An IRL
 policy at an earlier checkpoint trained on an earlier state of its own reward: it joins the group of
 its run and seed (RUN#SEED), so the checkpoints of one IRL seed compete with each other.
 
