@@ -106,8 +106,9 @@ class Candidate:
     lineage: str | None = None  # RUN#SEED of an IRL policy: its own reward, whatever the checkpoint
 
 
-def candidate_episodes(spec: str, episodes: int, key: int) -> list[Candidate]:
-    """Every seed's policy of a run (RUN or RUN@STEP), rolled out in one vmapped program."""
+def candidate_episodes(spec: str, episodes: int, key: int, programs: dict | None = None) -> list[Candidate]:
+    """Every seed's policy of a run (RUN or RUN@STEP), rolled out in one vmapped program;
+    `programs` (config -> jitted rollout) lets the checkpoints of one run share one compile."""
     from imarl_jax import evaluate
 
     run, step = parse_run(spec)
@@ -115,8 +116,11 @@ def candidate_episodes(spec: str, episodes: int, key: int) -> list[Candidate]:
     indices = list(range(evaluate.seed_count(run, step)))
     trainer, params, scaler, seeds, export = evaluate.load_policies(run, indices, step=step)
     reward, per_seed = evaluate.learned_reward_of(run, trainer, export, indices)
-    rollout = jax.vmap(evaluate.make_rollout(trainer, episodes, record=True), in_axes=(0, 0, None))
-    trajs = jax.device_get(jax.jit(rollout)(params, scaler, jax.random.PRNGKey(key)))
+    programs = {} if programs is None else programs
+    if config not in programs:  # an MJX rollout compiles in minutes on a CPU
+        programs[config] = jax.jit(jax.vmap(evaluate.make_rollout(trainer, episodes, record=True),
+                                            in_axes=(0, 0, None)))
+    trajs = jax.device_get(programs[config](params, scaler, jax.random.PRNGKey(key)))
     out = []
     for j, i in enumerate(indices):
         traj = jax.tree_util.tree_map(lambda x: x[j], trajs)
@@ -150,7 +154,8 @@ def select(reward_runs: Sequence[str], candidate_runs: Sequence[str], episodes: 
            key: int = 12345) -> tuple[list[dict], list[dict]]:
     """(one report per candidate policy, one pick per group of candidates on the same reward)."""
     jury = load_jury(reward_runs)
-    candidates = [c for run in candidate_runs for c in candidate_episodes(run, episodes, key)]
+    programs: dict = {}
+    candidates = [c for run in candidate_runs for c in candidate_episodes(run, episodes, key, programs)]
     if len(candidates) < 2:
         raise ConfigError("--candidates: need at least two policies to choose between")
     # Groups are named after the juror's run and seed without its step, so that a transfer onto a
