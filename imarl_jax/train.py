@@ -488,14 +488,17 @@ class Trainer:
     def _warm_up_reward(self, state: TrainState, hp: HParams, key: jax.Array, demos) -> gcl.GCLState:
         """`gcl.warmup_steps` reward steps on the just seeded background set, each on a fresh
         minibatch (O(minibatch) each); not counted in the reward metrics."""
-        cfg = self.config.gcl
         rescale = self._rescale(state)
 
         def one_step(g, k):
-            g, _ = gcl.update(g, k, hp.gcl, self.reward_fn, self.reward_optimizer, demos, rescale,
-                              cfg.demo_batch, cfg.background_batch, cfg.pooling, self.negative_batch)
-            return g, None
-        return jax.lax.scan(one_step, state.gcl, jax.random.split(key, cfg.warmup_steps))[0]
+            return self._reward_step(g, k, hp, demos, rescale)[0], None
+        return jax.lax.scan(one_step, state.gcl, jax.random.split(key, self.config.gcl.warmup_steps))[0]
+
+    def _reward_step(self, g: gcl.GCLState, key: jax.Array, hp: HParams, demos, rescale):
+        """One Adam step of the reward on a fresh minibatch: (GCL state, stats)."""
+        cfg = self.config.gcl
+        return gcl.update(g, key, hp.gcl, self.reward_fn, self.reward_optimizer, demos, rescale,
+                          cfg.demo_batch, cfg.background_batch, cfg.pooling, self.negative_batch)
 
     def _refresh_rewards(self, state: TrainState, hp: HParams) -> TrainState:
         """Every replay reward (all entries, all agents) from the current reward network, then the
@@ -527,8 +530,7 @@ class Trainer:
             state = self._insert_episodes(state, newest, step, demos)
 
         def one_step(g, k):
-            return gcl.update(g, k, hp.gcl, self.reward_fn, self.reward_optimizer, demos, self._rescale(state),
-                              cfg.demo_batch, cfg.background_batch, cfg.pooling, self.negative_batch)
+            return self._reward_step(g, k, hp, demos, self._rescale(state))
 
         if cfg.reward_steps == 1:   # SPEC 5: one Adam step (and the key of every earlier run)
             g, stats = one_step(state.gcl, key)
