@@ -12,6 +12,9 @@ parameters, observation scaling, controller, counters; no replay), which is what
 transfer and evaluation on another machine need:
 
     export = load_export("runs/NAME")    # dict of numpy arrays with a leading seed axis + "meta"
+
+Each checkpoint's export is also kept as `run_dir/exports/<env_steps>.npz` (never pruned), so
+`load_export(run_dir, step)` reads any checkpoint's parameters without the checkpoint itself.
 """
 
 from __future__ import annotations
@@ -136,6 +139,7 @@ def _restore_by_path(path: str, shapes, error: Exception):
 # ----------------------------------------------------------------------------- light export
 
 EXPORT = "export.npz"
+EXPORTS = "exports"
 
 
 def light_tree(state) -> dict:
@@ -150,28 +154,58 @@ def light_tree(state) -> dict:
     return tree
 
 
-def save_export(run_dir: str, state, step: int, seeds) -> str:
-    flat = traverse_util.flatten_dict(jax.device_get(light_tree(state)), sep="/")
-    meta = {"step": int(step), "seeds": list(seeds)}
-    path = os.path.join(run_dir, EXPORT)
-    tmp = path + ".tmp.npz"
-    np.savez(tmp, meta=np.array(json.dumps(meta)), **{k: np.asarray(v) for k, v in flat.items()})
+def _export_dir(run_dir: str) -> str:
+    return os.path.join(run_dir, EXPORTS)
+
+
+def export_steps(run_dir: str) -> list[int]:
+    """Steps of the per-checkpoint light exports (`run_dir/exports/<step>.npz`)."""
+    path = _export_dir(run_dir)
+    if not os.path.isdir(path):
+        return []
+    return sorted(int(name[:-4]) for name in os.listdir(path) if name.endswith(".npz") and name[:-4].isdigit())
+
+
+def _write_npz(path: str, arrays: dict) -> None:
+    tmp = path + ".tmp.npz"  # a crash mid-write never leaves a truncated export under the real name
+    np.savez(tmp, **arrays)
     os.replace(tmp, path)
+
+
+def save_export(run_dir: str, state, step: int, seeds) -> str:
+    """Write the light export of `state` as `export.npz` (the latest) and `exports/<step>.npz`.
+    The per-step copies are never pruned (a few hundred KB each): a run brought back without its
+    checkpoints still evaluates, selects and analyses every checkpoint (`RUN@STEP`, `--step`)."""
+    flat = traverse_util.flatten_dict(jax.device_get(light_tree(state)), sep="/")
+    arrays = {"meta": np.array(json.dumps({"step": int(step), "seeds": list(seeds)})),
+              **{k: np.asarray(v) for k, v in flat.items()}}
+    os.makedirs(_export_dir(run_dir), exist_ok=True)
+    _write_npz(os.path.join(_export_dir(run_dir), f"{int(step)}.npz"), arrays)
+    path = os.path.join(run_dir, EXPORT)
+    _write_npz(path, arrays)
     return path
 
 
+def _read_export(path: str) -> dict:
+    with np.load(path, allow_pickle=False) as f:
+        data = {k: f[k] for k in f.files}
+    meta = json.loads(str(data.pop("meta")))
+    tree = traverse_util.unflatten_dict(data, sep="/")
+    tree["meta"] = meta
+    return tree
+
+
 def load_export(run_dir: str, step: int | None = None) -> dict:
-    """Nested dict of the light export (leading seed axis). Reads `export.npz`; with `step`, or
-    when there is no export, the full checkpoint is restored and reduced instead."""
+    """Nested dict of the light export (leading seed axis). Reads `export.npz`, or with `step`
+    `exports/<step>.npz`; where that export is missing (runs from before per-step exports) the
+    full checkpoint is restored and reduced instead."""
     from envs.schema import ConfigError
-    path = os.path.join(run_dir, EXPORT)
-    if step is None and os.path.exists(path):
-        with np.load(path, allow_pickle=False) as f:
-            data = {k: f[k] for k in f.files}
-        meta = json.loads(str(data.pop("meta")))
-        tree = traverse_util.unflatten_dict(data, sep="/")
-        tree["meta"] = meta
-        return tree
+    path = os.path.join(run_dir, EXPORT) if step is None else os.path.join(_export_dir(run_dir), f"{int(step)}.npz")
+    if os.path.exists(path):
+        return _read_export(path)
+    if step is not None and not os.path.isdir(os.path.join(_dir(run_dir), str(step))):
+        kept = ", ".join(map(str, sorted(set(steps(run_dir)) | set(export_steps(run_dir))))) or "none"
+        raise ConfigError(f"{run_dir}: no checkpoint at step {step} (kept: {kept})")
     if latest_step(run_dir) is None:
         raise ConfigError(f"{run_dir}: neither {EXPORT} nor a checkpoint")
     _, state, seeds = restore(run_dir, step)

@@ -10,7 +10,8 @@ gets its return under that reward (`learned_return_mean`, per agent-trajectory, 
 `imarl_jax.reward` reports it): it ranks policies by what they were trained to earn, without the
 environment's reward, e.g. a continued IRL policy against a fresh one on the same frozen reward.
 Reads the run's light export (`export.npz`), so a run trained on a GPU is evaluated anywhere;
-`--step N` evaluates the kept checkpoint of step N instead (the full state, restored).
+`--step N` evaluates the checkpoint of step N instead (its light export `exports/N.npz`, which
+is kept for every checkpoint, or the full checkpoint where a run predates those).
 With `--gymnasium ID` the episodes run in Gymnasium's own CPU environment instead of MJX (the
 referee: what was learned in MJX must hold in the standard simulator). `--set` changes the
 environment only (`env.*`): e.g. `env.solver_iterations=16` (what a cheaper MJX solver does to a
@@ -261,7 +262,7 @@ def main(argv: Sequence[str] | None = None) -> None:
                         help="change the environment (MJX rollouts; e.g. env.solver_iterations=16)")
     parser.add_argument("--sample", action="store_true", help="draw the actions from the policy instead of its mean")
     parser.add_argument("--step", type=int, default=None, metavar="N",
-                        help="evaluate the kept checkpoint of env step N (default: the light export)")
+                        help="evaluate the checkpoint of env step N (its light export exports/N.npz; default: the latest)")
     args = parser.parse_args(argv)
     if args.gymnasium and args.set:
         from envs.schema import ConfigError

@@ -780,7 +780,7 @@ def main(argv: Sequence[str] | None = None) -> None:
                   f"stopped by {summary['stopped_by'] or 'the time limit'} (continue with --resume {out})")
     print(f"{state_word}: {summary['env_steps']} environment steps in {summary['wall_time_s']:.0f} s; last interval "
           + ", ".join(f"{k} {_fmt(v)}" for k, v in reached.items())
-          + f"\nfiles: {out}/ (config.yaml, metrics.jsonl, summary.json, export.npz, checkpoints/)", file=sys.stderr)
+          + f"\nfiles: {out}/ (config.yaml, metrics.jsonl, summary.json, export.npz, exports/, checkpoints/)", file=sys.stderr)
     print(json.dumps({"run_dir": out, "env_steps": summary["env_steps"], "finished": summary["finished"],
                       "wall_time_s": round(summary["wall_time_s"], 1), **reached}))
     _exit_if_signalled([summary["stopped_by"]])

@@ -257,6 +257,7 @@ def test_resume_continues_exactly_and_evaluate(tmp_path, capsys):
     half = tiny_config("train.total_steps=60")
     runner.run(half, str(tmp_path / "half"), num_seeds=2, progress=False)
     shutil.rmtree(tmp_path / "half" / "checkpoints" / "60")
+    os.remove(tmp_path / "half" / "exports" / "60.npz")  # written after the checkpoint: lost with it
     walls = {r["env_steps"]: r["wall_time"] for r in map(json.loads, open(tmp_path / "half" / "metrics.jsonl"))}
     resumed = cfg.load_config(str(tmp_path / "half" / "config.yaml"), ["train.total_steps=80"])
     runner.run(resumed, str(tmp_path / "half"), num_seeds=2, resume=True, progress=False)
@@ -301,8 +302,21 @@ def test_resume_continues_exactly_and_evaluate(tmp_path, capsys):
     assert latest["env_steps"] == 80 and latest["returns"] == report["returns"]
     older = evaluate.evaluate_run(str(tmp_path / "full"), seed_index=1, episodes=3, step=kept[0])
     assert older["env_steps"] == kept[0] < 80
-    with pytest.raises(cfg.ConfigError, match=f"no checkpoint at step 7 \\(kept: {', '.join(map(str, kept))}\\)"):
+    # Every checkpoint leaves its light export, pruned checkpoints included; a step's export is what
+    # its full checkpoint gives (a run directory without exports/ restores the checkpoint instead),
+    # and a run brought back without checkpoints still evaluates every step.
+    exported = checkpoint.export_steps(str(tmp_path / "full"))
+    assert set(kept) <= set(exported) and exported[-1] == 80
+    shutil.copytree(tmp_path / "full", tmp_path / "no_exports", ignore=shutil.ignore_patterns("exports"))
+    shutil.copytree(tmp_path / "full", tmp_path / "light", ignore=shutil.ignore_patterns("checkpoints"))
+    restored = evaluate.evaluate_run(str(tmp_path / "no_exports"), seed_index=1, episodes=3, step=kept[0])
+    exported_only = evaluate.evaluate_run(str(tmp_path / "light"), seed_index=1, episodes=3, step=kept[0])
+    assert restored["returns"] == older["returns"] == exported_only["returns"]
+    listed = ", ".join(map(str, exported))
+    with pytest.raises(cfg.ConfigError, match=f"no checkpoint at step 7 \\(kept: {listed}\\)"):
         evaluate.evaluate_run(str(tmp_path / "full"), episodes=1, step=7)
+    with pytest.raises(cfg.ConfigError, match=f"no checkpoint at step 7 \\(kept: {', '.join(map(str, kept))}\\)"):
+        evaluate.evaluate_run(str(tmp_path / "no_exports"), episodes=1, step=7)
     capsys.readouterr()
     evaluate.main(["--run", str(tmp_path / "full"), "--all-seeds", "--episodes", "1", "--step", str(kept[0])])
     lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
