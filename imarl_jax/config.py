@@ -87,6 +87,10 @@ class VracerConfig:
                                    "or frozen; not in SPEC; 1 = off); returns in the metrics stay unscaled. Why: "
                                    "ReF-ER's KL term does not scale with the reward, and a learned reward of "
                                    "0.02 per step leaves it dominant (RESULTS session 27)")
+    value_warmup: int = spec(0, low=0,
+                             doc="first policy updates that train the value only, the policy held by a full-weight "
+                                 "KL to the behaviour (not in SPEC; 0 = off). Why: a cloned policy's first "
+                                 "gradients against an untrained value undo the clone (RESULTS session 35)")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -8,7 +8,11 @@ back to the sampled entries, and advance the ReF-ER schedules. Gradients (as los
 - penalty: (1 - beta) KL(mu || pi), always;
 - optional, not in SPEC (`vracer.mean_penalty` lambda, default 0): lambda sum_a max(0, |m_a - centre| /
   half_range - 1)^2, which pulls a clipped normal's mean back towards the box: far outside it the
-  boundary mass is ~1 and the log-density has almost no gradient left (RESULTS, session 14).
+  boundary mass is ~1 and the log-density has almost no gradient left (RESULTS, session 14);
+- optional, not in SPEC (`vracer.value_warmup` K, default 0): for the first K updates the policy
+  term is off and the penalty weighs KL(mu || pi) fully (beta = 0 in the loss; the ReF-ER schedule
+  runs on), so the value fits the current policy before that policy follows its advantages: a
+  behaviour-cloned start otherwise takes its first steps on an untrained value (RESULTS, session 35).
 """
 
 from __future__ import annotations
@@ -34,6 +38,7 @@ class HParams:
     annealing: jax.Array
     mean_penalty: jax.Array  # lambda of the optional mean-outside-the-box loss (0: off)
     reward_scale: jax.Array  # factor on the rewards replay stores (1: off); applied by train.py
+    value_warmup: jax.Array  # policy updates (from the first) that train the value only (0: off)
 
     @classmethod
     def from_config(cls, vracer_config) -> "HParams":
@@ -41,7 +46,8 @@ class HParams:
         f = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
         return cls(gamma=f(c.gamma), learning_rate=f(c.learning_rate), cutoff=f(c.cutoff),
                    target_off_policy=f(c.target_off_policy), beta=f(c.beta), annealing=f(c.annealing),
-                   mean_penalty=f(c.mean_penalty), reward_scale=f(c.reward_scale))
+                   mean_penalty=f(c.mean_penalty), reward_scale=f(c.reward_scale),
+                   value_warmup=f(c.value_warmup))
 
 
 @struct.dataclass
@@ -133,8 +139,11 @@ def update(params, opt_state, mem: replay.ReplayMemory, refer: ReferState, key: 
     """One V-RACER/ReF-ER policy update; returns (params, opt_state, mem, refer, stats)."""
     batch = replay.sample(mem, key, batch_size)
 
+    # During the value warm-up beta is 0 in the loss: no policy term, the full KL to the behaviour.
+    beta = jnp.where(refer.num_updates.astype(jnp.float32) < hp.value_warmup, 0.0, refer.beta)
+
     def loss_fn(p):
-        losses, aux = sample_losses(p, policy, batch, hp.gamma, refer.beta, refer.cutoff, log_rho_clip,
+        losses, aux = sample_losses(p, policy, batch, hp.gamma, beta, refer.cutoff, log_rho_clip,
                                      hp.mean_penalty)
         return jnp.sum(losses), aux  # summed over the B x N samples of the minibatch
 

@@ -38,7 +38,8 @@ def trainer():
 def test_refer_schedules_against_numpy():
     hp = vracer.HParams(gamma=jnp.float32(0.99), learning_rate=jnp.float32(1e-3), cutoff=jnp.float32(4.0),
                         target_off_policy=jnp.float32(0.1), beta=jnp.float32(0.3), annealing=jnp.float32(5e-3),
-                        mean_penalty=jnp.float32(0.0), reward_scale=jnp.float32(1.0))
+                        mean_penalty=jnp.float32(0.0), reward_scale=jnp.float32(1.0),
+                        value_warmup=jnp.float32(0.0))
     lr, c = vracer.schedules(hp, jnp.int32(200))
     assert float(lr) == pytest.approx(1e-3 / (1 + 5e-3 * 200), rel=1e-6)
     assert float(c) == pytest.approx(4.0 / (1 + 5e-3 * 200), rel=1e-6)
@@ -107,10 +108,14 @@ def test_per_sample_losses_against_float64():
 
 # ----------------------------------------------------------------------------- the loop
 
-def test_training_updates_and_counts(trainer):
-    hp = trainer.hparams()
-    state = train.init_states(trainer, [0])
-    state, m = train.make_advance(trainer, 30)(state, hp, jnp.int32(0))
+@pytest.fixture(scope="module")
+def advanced(trainer):
+    """(state, metrics) of one seed after 30 iterations: one compile for the tests that read it."""
+    return train.make_advance(trainer, 30)(train.init_states(trainer, [0]), trainer.hparams(), jnp.int32(0))
+
+
+def test_training_updates_and_counts(trainer, advanced):
+    state, m = advanced
     assert int(m["env_steps"][0]) == 60 and int(m["policy_updates"][0]) > 0
     assert bool(state.scaler.fitted[0])
     # Far-policy count is exact (a recount over the filled replay).
@@ -119,6 +124,35 @@ def test_training_updates_and_counts(trainer):
     # The unbatched schedule agrees with the state's own update counter.
     assert int(state.refer.num_updates[0]) == int(trainer.updates_before(jnp.int32(30)))
     assert m["episodes"][0] == 6 and np.isfinite(m["episode_return"][0]) and 0 <= m["rotation"][0] <= 1
+
+
+def test_value_warmup_is_an_update_with_beta_zero_in_the_loss_for_the_first_k_updates(trainer, advanced):
+    """`vracer.value_warmup` K: while fewer than K updates were made, one update is exactly the update
+    with beta = 0 in its loss (no policy term, the full KL to the behaviour) and the ReF-ER schedule
+    of the true beta; from the K-th on it is the plain update."""
+    hp, (state, _) = trainer.hparams(), advanced
+    one = lambda tree: jax.tree_util.tree_map(lambda x: x[0], tree)  # noqa: E731
+    params, opt_state, mem, refer = one(state.policy_params), one(state.policy_opt), one(state.replay), one(state.refer)
+    k = int(refer.num_updates)
+    assert k > 0 and 0.0 < float(refer.beta) < 1.0
+    v = hp.vracer
+    step = jax.jit(lambda refer_, hp_: vracer.update(params, opt_state, mem, refer_, jax.random.PRNGKey(3), hp_,
+                                                     trainer.policy, trainer.optimizer, trainer.config.vracer.batch_size,
+                                                     trainer.config.vracer.log_rho_clip))
+    warm = step(refer, v.replace(value_warmup=jnp.float32(k + 1)))
+    beta0 = step(refer.replace(beta=jnp.float32(0.0)), v)
+    plain = step(refer, v)
+    after = step(refer, v.replace(value_warmup=jnp.float32(k)))  # the K-th update onwards: plain
+    leaves = lambda out: jax.tree_util.tree_leaves((out[0], out[2].vtbc, out[4]))  # noqa: E731
+    for a, b in zip(leaves(warm), leaves(beta0)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    for a, b in zip(leaves(after), leaves(plain)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert float(warm[3].beta) == float(plain[3].beta) != float(beta0[3].beta)  # the schedule's own beta
+    assert not np.array_equal(np.asarray(jax.tree_util.tree_leaves(warm[0])[0]),
+                              np.asarray(jax.tree_util.tree_leaves(plain[0])[0]))
+    with pytest.raises(cfg.ConfigError, match="vracer.value_warmup"):
+        tiny_config("vracer.value_warmup=-1")
 
 
 def test_iteration_body_has_no_branches_and_rows_follow_the_iteration_index(trainer):
