@@ -487,7 +487,8 @@ class Trainer:
 
     def _warm_up_reward(self, state: TrainState, hp: HParams, key: jax.Array, demos) -> gcl.GCLState:
         """`gcl.warmup_steps` reward steps on the just seeded background set, each on a fresh
-        minibatch (O(minibatch) each); not counted in the reward metrics."""
+        minibatch (O(minibatch) each); counted in `gcl.num_updates` (logged `reward_updates`), not in the
+        interval's reward averages."""
         rescale = self._rescale(state)
 
         def one_step(g, k):
