@@ -89,8 +89,9 @@ class VracerConfig:
                                    "0.02 per step leaves it dominant (RESULTS session 27)")
     value_warmup: int = spec(0, low=0,
                              doc="first policy updates that train the value only, the policy held by a full-weight "
-                                 "KL to the behaviour (not in SPEC; 0 = off). Why: a cloned policy's first "
-                                 "gradients against an untrained value undo the clone (RESULTS session 35)")
+                                 "KL to the behaviour (not in SPEC; 0 = off). Why: a cloned policy's first steps "
+                                 "otherwise follow an untrained value; it tells that apart from what the learned "
+                                 "reward does to the clone (RESULTS session 35)")
 
 
 @dataclasses.dataclass(frozen=True)
