@@ -180,9 +180,11 @@ def save_export(run_dir: str, state, step: int, seeds) -> str:
     arrays = {"meta": np.array(json.dumps({"step": int(step), "seeds": list(seeds)})),
               **{k: np.asarray(v) for k, v in flat.items()}}
     os.makedirs(_export_dir(run_dir), exist_ok=True)
-    _write_npz(os.path.join(_export_dir(run_dir), f"{int(step)}.npz"), arrays)
+    per_step = os.path.join(_export_dir(run_dir), f"{int(step)}.npz")
+    _write_npz(per_step, arrays)
     path = os.path.join(run_dir, EXPORT)
-    _write_npz(path, arrays)
+    shutil.copyfile(per_step, path + ".tmp.npz")  # the same bytes, serialised once
+    os.replace(path + ".tmp.npz", path)
     return path
 
 

@@ -12,7 +12,8 @@ back to the sampled entries, and advance the ReF-ER schedules. Gradients (as los
 - optional, not in SPEC (`vracer.value_warmup` K, default 0): for the first K updates the policy
   term is off and the penalty weighs KL(mu || pi) fully (beta = 0 in the loss; the ReF-ER schedule
   runs on), so the value fits the current policy before that policy follows its advantages: a
-  behaviour-cloned start otherwise takes its first steps on an untrained value (RESULTS, session 35).
+  behaviour-cloned start otherwise takes its first steps on an untrained value (RESULTS, session 35:
+  on Hopper the clone still fell once the policy moved; the learned reward, not the value, did it).
 """
 
 from __future__ import annotations
