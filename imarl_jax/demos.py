@@ -300,15 +300,18 @@ def make_random_swarm_episodes(out: str, num: int, seed: int = 0, env_options: d
 
 
 def record_from_run(run_dir: str, out: str, episodes: int, seed_index: int = 0, key: int = 0,
-                    step: int | None = None) -> str:
+                    step: int | None = None, action_noise: float = 0.0) -> str:
     """Demonstrations from a trained policy's mean action (an expert made by RL), in the file
     format above; episodes that terminate early are padded and carry `lengths`. `step` takes the
     kept checkpoint of that environment step instead of the run's latest export (RL returns
-    oscillate: the best checkpoint may not be the last)."""
+    oscillate: the best checkpoint may not be the last). `action_noise` s > 0 adds N(0, s^2) half-widths
+    of the box to every action (clipped): counter-examples from a noise-injected demonstrator (D-REX)."""
     from imarl_jax import evaluate
+    if not action_noise >= 0:
+        raise ConfigError(f"--action-noise must be >= 0 (half-widths of the action box), got {action_noise}")
     trainer, params, scaler, seeds, export = evaluate.load_policy(run_dir, seed_index, step)
     traj = jax.device_get(evaluate.rollout_policy(trainer, params, scaler, jax.random.PRNGKey(key), episodes,
-                                                  record=True))
+                                                  record=True, action_noise=action_noise))
     alive = evaluate.alive_steps(traj["done"])
     lengths = alive.sum(axis=1).astype(np.int32)
     arrays = {"obs": np.asarray(traj["obs"], np.float32), "actions": np.asarray(traj["action"], np.float32),
@@ -323,7 +326,7 @@ def record_from_run(run_dir: str, out: str, episodes: int, seed_index: int = 0, 
     meta = {"env": {"name": trainer.config.env.name, **dataclasses.asdict(env.params)},
             "source_run": os.path.abspath(run_dir), "source_seed": seeds[seed_index],
             "source_env_steps": int(np.asarray(export["env_steps"])[seed_index]), "policy": "mean action",
-            "rollout_key": key, "returns": arrays["rewards"].mean(axis=2).sum(axis=1).tolist(),
+            "action_noise": action_noise, "rollout_key": key, "returns": arrays["rewards"].mean(axis=2).sum(axis=1).tolist(),
             "package_version": __version__}
     save(out, arrays, meta)
     return out
@@ -383,6 +386,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     fr.add_argument("--episodes", type=int, default=100)
     fr.add_argument("--out", required=True)
     fr.add_argument("--key", type=int, default=0, help="random key of the rollouts (resets, noise)")
+    fr.add_argument("--action-noise", type=float, default=0.0, metavar="S",
+                    help="add N(0, S^2) half-widths of the action box to every action (clipped): counter-examples "
+                         "for gcl.negatives from a noise-injected demonstrator (default 0: the mean action)")
     fr.add_argument("--step", type=int, default=None, metavar="N",
                     help="record from the kept checkpoint of env step N (default: the light export)")
     ra = sub.add_parser("random", help="swarm episodes of uniformly random turns (counter-examples for gcl.negatives)")
@@ -405,7 +411,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     if args.command == "from-run":
         if args.episodes < 1:
             raise ConfigError("--episodes must be >= 1")
-        path = record_from_run(args.run, args.out, args.episodes, args.seed, args.key, args.step)
+        path = record_from_run(args.run, args.out, args.episodes, args.seed, args.key, args.step,
+                               args.action_noise)
         demos = load(path)
         print(json.dumps({"out": path, "episodes": demos.num_episodes,
                           "return_mean": float(np.mean(demos.meta["returns"])),

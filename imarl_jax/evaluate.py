@@ -37,13 +37,14 @@ from imarl_jax.config import cli_main
 
 
 def rollout_policy(trainer, params, scaler, key: jax.Array, num_episodes: int, record: bool = False,
-                   sample: bool = False):
-    """K episodes in parallel with the policy mean (with `sample`, actions drawn from the policy);
-    returns per-step arrays [K, T, ...]."""
-    return jax.jit(make_rollout(trainer, num_episodes, record, sample))(params, scaler, key)
+                   sample: bool = False, action_noise: float = 0.0):
+    """K episodes in parallel with the policy mean (with `sample`, actions drawn from the policy;
+    with `action_noise` s > 0, the action plus N(0, s^2) per component in units of the box's
+    half-width, clipped to the box); returns per-step arrays [K, T, ...]."""
+    return jax.jit(make_rollout(trainer, num_episodes, record, sample, action_noise))(params, scaler, key)
 
 
-def make_rollout(trainer, num_episodes: int, record: bool = False, sample: bool = False):
+def make_rollout(trainer, num_episodes: int, record: bool = False, sample: bool = False, action_noise: float = 0.0):
     """The pure `rollout(params, scaler, key, learned=None)` behind `rollout_policy`: vmap it over
     stacked params and scalers to roll out several seeds in one program. With a `gcl.LearnedReward`
     the steps also carry its per-agent `learned_reward`."""
@@ -57,6 +58,8 @@ def make_rollout(trainer, num_episodes: int, record: bool = False, sample: bool 
             def step(carry, kk):
                 state, obs = carry
                 action, std = _act(trainer, params, scaler, obs, jax.random.fold_in(kk, 1), sample)  # kk stays the env's
+                if action_noise:  # static: without it the rollout is the one of earlier runs
+                    action = _perturb(trainer.policy, action, jax.random.fold_in(kk, 2), action_noise)
                 new, new_obs, reward, terminated, truncated, info = env.step(state, action, kk)
                 out = {"reward": reward, "done": jnp.any(terminated | truncated), **info,
                        **_action_diagnostics(trainer, action, std)}
@@ -82,6 +85,15 @@ def _act(trainer, params, scaler, obs, key, sample: bool):
     if sample:
         return distributions.sample(p.kind, key, mean, std, p.low, p.high), std
     return distributions.mode(p.kind, mean, p.low, p.high), std
+
+
+def _perturb(policy, action, key, scale: float):
+    """The action plus N(0, scale^2) noise in half-widths of the box, clipped to the box: the
+    noise-injected demonstrator of D-REX (Brown et al., 2019), whose episodes are worse than
+    the demonstrations without anyone judging them (counter-examples for `gcl.negatives`)."""
+    half_width = (policy.high - policy.low) / 2
+    noisy = action + scale * half_width * jax.random.normal(key, action.shape)
+    return jnp.clip(noisy, policy.low, policy.high)
 
 
 def _action_diagnostics(trainer, action, std) -> dict:

@@ -458,6 +458,27 @@ def test_demos_from_run_records_the_policy_in_the_demo_format(irl_run, tmp_path,
     assert demos_lib.load(older, env_name="swarm", num_agents=4).meta["source_env_steps"] == 120
 
 
+def test_demos_from_run_with_action_noise_records_a_perturbed_demonstrator(irl_run, tmp_path):
+    """D-REX-style counter-examples: the same key without noise gives the mean action's episodes;
+    with noise every action moves off the mean by a spread near the asked one, inside the box."""
+    _, run_dir, _ = irl_run
+    clean, noisy = str(tmp_path / "clean.npz"), str(tmp_path / "noisy.npz")
+    demos_lib.main(["from-run", "--run", run_dir, "--episodes", "4", "--out", clean])
+    demos_lib.main(["from-run", "--run", run_dir, "--episodes", "4", "--out", noisy, "--action-noise", "0.3"])
+    a, b = demos_lib.load(clean, env_name="swarm", num_agents=4), demos_lib.load(noisy, env_name="swarm", num_agents=4)
+    assert a.meta["action_noise"] == 0 and b.meta["action_noise"] == 0.3
+    np.testing.assert_array_equal(a.obs[:, 0], b.obs[:, 0])   # the same resets: only the actions differ
+    policy = evaluate.load_policy(run_dir)[0].policy
+    low, high = np.asarray(policy.low), np.asarray(policy.high)
+    assert np.all(b.actions >= low) and np.all(b.actions <= high)
+    # The noise on the first step's actions, where both share the observation: mean-action ones
+    # inside the box are moved by about 0.3 half-widths (clipping only shrinks it).
+    shift = (b.actions[:, 0] - a.actions[:, 0]) / ((high - low) / 2)
+    assert 0.15 < np.std(shift) <= 0.3 * 1.3 and np.all(np.abs(shift) > 0)
+    with pytest.raises(cfg.ConfigError, match="action-noise"):
+        demos_lib.record_from_run(run_dir, noisy, episodes=1, action_noise=-1.0)
+
+
 def test_program_allocates_nothing_replay_sized_beyond_the_state(tmp_path):
     """The one-off rescaling of replay (moments, then (obs - mean) / std) made a second buffer of
     the stored observations, and in the branch that also starts GCL XLA copied them twice more:
