@@ -91,9 +91,9 @@ def _perturb(policy, action, key, scale: float):
     """The action plus N(0, scale^2) noise in half-widths of the box, clipped to the box: the
     noise-injected demonstrator of D-REX (Brown et al., 2019), whose episodes are worse than
     the demonstrations without anyone judging them (counter-examples for `gcl.negatives`)."""
-    half_width = (policy.high - policy.low) / 2
-    noisy = action + scale * half_width * jax.random.normal(key, action.shape)
-    return jnp.clip(noisy, policy.low, policy.high)
+    half_width = (policy.high - policy.low) / 2   # a clipped normal around the action
+    return distributions.sample("clipped_normal", key, action, scale * half_width * jnp.ones_like(action),
+                                policy.low, policy.high)
 
 
 def _action_diagnostics(trainer, action, std) -> dict:
