@@ -8,8 +8,9 @@ directory and renames it when complete, so an interrupted save never replaces a 
 state of an S-seed run has a leading seed axis on every leaf.
 
 Beside each checkpoint goes a light export, `run_dir/export.npz` (a few MB: policy and reward
-parameters, observation scaling, controller, counters; no replay), which is what analysis, reward
-transfer and evaluation on another machine need:
+parameters with their Adam moments, observation scaling, ReF-ER state, controller, counters; no
+replay), which is what analysis, reward transfer, evaluation and a warm start on another machine
+need:
 
     export = load_export("runs/NAME")    # dict of numpy arrays with a leading seed axis + "meta"
 
@@ -26,7 +27,7 @@ import shutil
 import jax
 import numpy as np
 import orbax.checkpoint as ocp
-from flax import traverse_util
+from flax import serialization, traverse_util
 
 from imarl_jax.config import load_config
 
@@ -146,9 +147,13 @@ def light_tree(state) -> dict:
     """The parts of a (seed-batched) training state that analysis needs, as a nested dict."""
     tree = {"policy_params": state.policy_params,
             "scaler": {"mean": state.scaler.mean, "std": state.scaler.std, "fitted": state.scaler.fitted},
-            "env_steps": state.env_steps, "policy_updates": state.refer.num_updates, "beta": state.refer.beta}
+            "env_steps": state.env_steps, "policy_updates": state.refer.num_updates, "beta": state.refer.beta,
+            # Adam's moments and the rest of ReF-ER's state: what a warm start needs (warm_start.py)
+            "policy_opt": serialization.to_state_dict(state.policy_opt),
+            "refer": {"learning_rate": state.refer.learning_rate, "cutoff": state.refer.cutoff}}
     if state.gcl is not None:
         tree["reward_params"] = state.gcl.params
+        tree["reward_opt"] = serialization.to_state_dict(state.gcl.opt_state)
         tree["controller"] = {"weights": state.gcl.controller.weights, "std": state.gcl.controller.std}
         tree["reward_updates"] = state.gcl.num_updates
     return tree

@@ -176,6 +176,15 @@ class RewardConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class WarmStartConfig:
+    """Continue from another run's light export (imarl_jax/warm_start.py): a run that cannot carry its
+    full checkpoint (replay, background set) to the next machine goes on from its parameters."""
+    from_run: str | None = spec(None, key="from", doc="run directory whose light export starts this run")
+    step: int | None = spec(None, low=0, doc="which export (exports/<step>.npz; default: the latest); the run's "
+                            "environment steps continue from it")
+
+
+@dataclasses.dataclass(frozen=True)
 class Config:
     env: EnvConfig = dataclasses.field(default_factory=EnvConfig)
     train: TrainConfig = dataclasses.field(default_factory=TrainConfig)
@@ -184,6 +193,7 @@ class Config:
     networks: NetworkConfig = dataclasses.field(default_factory=NetworkConfig)
     gcl: GclConfig = dataclasses.field(default_factory=GclConfig)
     reward: RewardConfig = dataclasses.field(default_factory=RewardConfig)
+    warm_start: WarmStartConfig = dataclasses.field(default_factory=WarmStartConfig)
 
     def validate(self, prefix: str) -> None:
         for key in ("policy_encoder", "reward_encoder"):
@@ -195,6 +205,13 @@ class Config:
                               "the squashed normal's mean lives before the tanh")
         if self.reward.init_policy and self.reward.from_run is None:
             raise ConfigError("reward.init_policy: needs reward.from (the run whose policy starts this one)")
+        if self.warm_start.step is not None and self.warm_start.from_run is None:
+            raise ConfigError("warm_start.step: needs warm_start.from (the run whose export starts this one)")
+        if self.warm_start.from_run is not None and self.reward.init_policy:
+            raise ConfigError("warm_start.from: the policy already comes from warm_start; drop reward.init_policy")
+        if self.warm_start.step is not None and self.warm_start.step >= self.train.total_steps:
+            raise ConfigError(f"warm_start.step: {self.warm_start.step} is out of range; must be < train.total_steps "
+                              f"({self.train.total_steps})")
         if self.gcl.bc_steps and not self.gcl.enabled:
             raise ConfigError("gcl.bc_steps: behaviour cloning needs gcl.enabled: true (its demonstrations)")
         if self.gcl.enabled and self.reward.from_run is not None:

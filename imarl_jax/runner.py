@@ -137,7 +137,10 @@ def run(config: Config, out_dir: str, num_seeds: int = 1, resume: bool = False, 
     axis is sharded over all visible devices when it divides evenly."""
     from imarl_jax import checkpoint, metrics as metrics_lib
 
+    from imarl_jax import warm_start
     ensure_demos(config, echo)
+    if not resume:
+        config = warm_start.resolve(config)  # config.yaml records the start step
     trainer = make_train(config)
     demos = trainer.demo_data()
     tc = config.train
@@ -173,6 +176,8 @@ def run(config: Config, out_dir: str, num_seeds: int = 1, resume: bool = False, 
             with open(grid_path, "w") as f:
                 json.dump({"points": points, "seeds": base_seeds}, f, indent=1)
         state = init_states(trainer, element_seeds, hp)
+        if config.warm_start.from_run is not None:
+            state = warm_start.apply(trainer, state, element_seeds, echo)
     if mesh is not None:
         state, hp = shard(state, mesh), shard(hp, mesh)
     seeds = element_seeds

@@ -16,6 +16,9 @@ frozen learned reward. Python runs only between chunks of blocks, to log and che
 
     python -m imarl_jax.train --config configs/swarm_rl.yaml [--set k=v ...] [--seeds S]
                               [--out runs/NAME] [--resume runs/NAME]
+
+`--resume` continues from the run's full checkpoint; `--set warm_start.from=RUN` starts a new run
+from another's light export (warm_start.py).
 """
 
 from __future__ import annotations
@@ -120,6 +123,7 @@ class Trainer:
     demos: gcl.DemoData | None = None   # host arrays; passed into the program, not baked into it
     initial_params: Any = None          # reward.init_policy: the source run's policy ...
     initial_scaler: "Scaler | None" = None  # ... and its fitted observation scaling
+    warm_start_iterations: int = 0      # warm_start: the iteration this run starts at (replay refills from there)
 
     @property
     def learns_reward(self) -> bool:
@@ -153,12 +157,13 @@ class Trainer:
     @property
     def clones_demos(self) -> bool:
         """gcl.bc_steps: the policy and its observation scaling start from behaviour cloning."""
-        return self.learns_reward and self.config.gcl.bc_steps > 0
+        return self.learns_reward and self.config.gcl.bc_steps > 0 and not self.warm_start_iterations
 
     @property
     def keeps_scaler(self) -> bool:
-        """The scaling is set at the start (a started or cloned policy learned with it), not fitted on replay."""
-        return self.initial_scaler is not None or self.clones_demos
+        """The scaling is set at the start (a started, cloned or warm-started policy learned with it), not
+        fitted on replay."""
+        return self.initial_scaler is not None or self.clones_demos or self.warm_start_iterations > 0
 
     def init(self, key: jax.Array, hp: HParams | None = None, demos: gcl.DemoData | None = None) -> TrainState:
         """A fresh training state; `hp` (default: the config's) seeds the ReF-ER state. With
@@ -275,9 +280,9 @@ class Trainer:
 
     def learning_starts(self) -> int:
         """Iterations before the first policy update: replay holds `start_size` time steps,
-        rounded up to a block boundary (where the rescaling is fitted)."""
+        rounded up to a block boundary (where the rescaling is fitted); counted from the warm start."""
         b = self.block_length
-        return math.ceil(math.ceil(self.config.replay.start_size / self.config.train.num_envs) / b) * b
+        return self.warm_start_iterations + math.ceil(math.ceil(self.config.replay.start_size / self.config.train.num_envs) / b) * b
 
     def chunk_iterations(self) -> int:
         """Iterations per logged chunk: `train.log_every` steps, rounded to whole blocks."""
@@ -480,7 +485,8 @@ class Trainer:
         # Oldest of the found episodes first, so that the FIFO later evicts the oldest.
         state = self._insert_episodes(state, replay.finished_episodes(state.replay, self.background_slots), step,
                                       demos)
-        if self.config.gcl.warmup_steps:  # static: without it the key stream of earlier runs is unchanged
+        if self.config.gcl.warmup_steps and not self.warm_start_iterations:  # static: without it the key stream
+            # of earlier runs is unchanged; a warm-started reward is trained already
             key, k_warmup = jax.random.split(state.key)
             state = state.replace(key=key, gcl=self._warm_up_reward(state, hp, k_warmup, demos))
         return self._refresh_rewards(state, hp)
@@ -658,10 +664,18 @@ def make_train(config: Config, load_data: bool = True) -> Trainer:
         if r.init_policy:
             initial_params, mean, std = checkpoint.initial_policy(export, r.seed, network, env.obs_dim, r.from_run)
             initial_scaler = Scaler(mean=mean, std=std, fitted=jnp.bool_(True))
-    return Trainer(config=config, env=env, network=network, policy=policy,
-                   optimizer=vracer.make_optimizer(v), updates_per_iteration=updates, info_keys=info_keys,
-                   reward_network=make_reward_network(config), reward_optimizer=gcl.make_optimizer(config.gcl),
-                   frozen_reward=frozen, demos=demos, initial_params=initial_params, initial_scaler=initial_scaler)
+    if config.warm_start.from_run is not None and config.warm_start.step is None:
+        raise ValueError("warm_start.step unset: make_train(warm_start.resolve(config))")
+    warm = 0 if config.warm_start.from_run is None else config.warm_start.step // config.train.num_envs
+    trainer = Trainer(config=config, env=env, network=network, policy=policy,
+                      optimizer=vracer.make_optimizer(v), updates_per_iteration=updates, info_keys=info_keys,
+                      reward_network=make_reward_network(config), reward_optimizer=gcl.make_optimizer(config.gcl),
+                      frozen_reward=frozen, demos=demos, initial_params=initial_params, initial_scaler=initial_scaler,
+                      warm_start_iterations=warm)
+    if warm:
+        from imarl_jax import warm_start
+        warm_start.check_grid(trainer)
+    return trainer
 
 
 def make_reward_network(config: Config) -> networks.Reward:

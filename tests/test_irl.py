@@ -557,3 +557,66 @@ def test_selection_scores_every_policy_under_every_seed_reward_and_picks_per_rew
     with pytest.raises(SystemExit) as stop:
         selection.main(["--rewards", str(tmp_path / "nowhere"), "--candidates", run_dir])
     assert stop.value.code == 2 and "nowhere: not a run directory" in capsys.readouterr().err
+
+
+def test_warm_start_goes_on_from_a_light_export_and_refills_replay_first(irl_run, tmp_path):
+    """warm_start.from / .step: seed 1 of the IRL run goes on from its export at step 120 (parameters,
+    Adam moments, scaling, ReF-ER state, counters restored; no replay), takes no policy update until
+    replay holds start_size steps again, counts steps on from 120, and resumes from its own checkpoint
+    without the source."""
+    from imarl_jax import warm_start
+    _, run_dir, _ = irl_run
+    overrides = [*TINY_IRL, f"gcl.demos={irl_run[0].gcl.demos}", "train.seed=1", f"warm_start.from={run_dir}",
+                 "warm_start.step=120", "train.total_steps=200"]
+    config = warm_start.resolve(cfg.from_dict(cfg.apply_overrides({}, overrides)))
+    trainer = train.make_train(config)
+    export = checkpoint.load_export(run_dir, 120)
+    start = warm_start.apply(trainer, train.init_states(trainer, [1]), [1], echo=lambda *a: None)
+    for tree, key in ((start.policy_params, "policy_params"), (start.gcl.params, "reward_params")):
+        for a, b in zip(jax.tree_util.tree_leaves(tree), jax.tree_util.tree_leaves(export[key])):
+            np.testing.assert_array_equal(np.asarray(a)[0], np.asarray(b)[1])
+    assert int(start.policy_opt.count[0]) == int(export["policy_opt"]["count"][1]) > 0
+    assert int(start.env_steps[0]) == 120 and int(start.refer.num_updates[0]) == int(export["policy_updates"][1])
+    assert int(start.gcl.num_updates[0]) == int(export["reward_updates"][1])
+    assert trainer.learning_starts() == 60 + train.make_train(irl_run[0]).learning_starts()
+    out = str(tmp_path / "warm")
+    runner.run(config, out, num_seeds=1, progress=False, echo=lambda *a: None)
+    rows = [json.loads(line) for line in open(os.path.join(out, "metrics.jsonl"))]
+    assert [r["env_steps"] for r in rows] == [160, 200] and rows[0]["seed"] == 1
+    _, state, _ = checkpoint.restore(out)
+    # of the 40 iterations since the start, 20 refill replay (start_size 40 / 2 envs), 20 update
+    done = int(export["policy_updates"][1]) + int(trainer.updates_before(jnp.int32(100)))
+    assert int(state.refer.num_updates[0]) == done > int(export["policy_updates"][1])
+    assert int(state.gcl.num_updates[0]) > int(export["reward_updates"][1])
+    assert cfg.load_config(os.path.join(out, "config.yaml")).warm_start.step == 120
+    resumed = dataclasses.replace(cfg.load_config(os.path.join(out, "config.yaml")),
+                                  train=dataclasses.replace(config.train, total_steps=240))
+    runner.run(resumed, out, num_seeds=1, resume=True, progress=False, echo=lambda *a: None)
+    assert int(checkpoint.load_export(out)["env_steps"][0]) == 240
+    # an export from before the Adam moments were exported: parameters restored, Adam afresh, said so
+    old = tmp_path / "old"
+    shutil.copytree(run_dir, old, ignore=shutil.ignore_patterns("checkpoints"))
+    npz = old / "exports" / "120.npz"
+    with np.load(npz) as f:
+        kept = {k: f[k] for k in f.files if not k.startswith(("policy_opt/", "reward_opt/", "refer/"))}
+    np.savez(npz, **kept)
+    said = []
+    old_config = dataclasses.replace(config, warm_start=dataclasses.replace(config.warm_start, from_run=str(old)))
+    fresh = warm_start.apply(dataclasses.replace(trainer, config=old_config),
+                             train.init_states(trainer, [1]), [1], echo=said.append)
+    assert int(fresh.policy_opt.count[0]) == 0 and "Adam starts afresh" in said[0]
+    bad = {"warm_start.step=130": "no export at step 130 \\(kept: 120, 240\\)",
+           "train.seed=5": None, f"warm_start.from={tmp_path}": "not a run directory"}
+    for override, message in bad.items():
+        c = cfg.from_dict(cfg.apply_overrides({}, [*overrides, override]))
+        if message is None:
+            with pytest.raises(cfg.ConfigError, match=r"seeds \[5\] are not in"):
+                t = train.make_train(warm_start.resolve(c))
+                warm_start.apply(t, train.init_states(t, [5]), [5])
+        else:
+            with pytest.raises(cfg.ConfigError, match=message):
+                warm_start.resolve(c)
+    with pytest.raises(cfg.ConfigError, match="warm_start.step: needs warm_start.from"):
+        cfg.from_dict(cfg.apply_overrides({}, ["warm_start.step=120"]))
+    latest = warm_start.resolve(cfg.from_dict(cfg.apply_overrides({}, [*overrides[:-2], "train.total_steps=400"])))
+    assert latest.warm_start.step == 240
