@@ -135,9 +135,8 @@ def run(config: Config, out_dir: str, num_seeds: int = 1, resume: bool = False, 
     `point_configs` (from `sweep.plan`) make a grid of traced hyper-parameters: the batch
     axis is then grid point x seed (point-major) and every metric row carries its point. The batch
     axis is sharded over all visible devices when it divides evenly."""
-    from imarl_jax import checkpoint, metrics as metrics_lib
+    from imarl_jax import checkpoint, metrics as metrics_lib, warm_start
 
-    from imarl_jax import warm_start
     ensure_demos(config, echo)
     if not resume:
         config = warm_start.resolve(config)  # config.yaml records the start step
