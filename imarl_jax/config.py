@@ -182,6 +182,8 @@ class WarmStartConfig:
     from_run: str | None = spec(None, key="from", doc="run directory whose light export starts this run")
     step: int | None = spec(None, low=0, doc="which export (exports/<step>.npz; default: the latest); the run's "
                             "environment steps continue from it")
+    point: int | None = spec(None, low=0, doc="which grid point of a sweep source (its rows are point-major: "
+                             "RUN/sweep.json lists the points); needed when the source has several")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -205,6 +207,8 @@ class Config:
                               "the squashed normal's mean lives before the tanh")
         if self.reward.init_policy and self.reward.from_run is None:
             raise ConfigError("reward.init_policy: needs reward.from (the run whose policy starts this one)")
+        if self.warm_start.point is not None and self.warm_start.from_run is None:
+            raise ConfigError("warm_start.point: needs warm_start.from (the sweep run whose export starts this one)")
         if self.warm_start.step is not None and self.warm_start.from_run is None:
             raise ConfigError("warm_start.step: needs warm_start.from (the run whose export starts this one)")
         if self.warm_start.from_run is not None and self.reward.init_policy:

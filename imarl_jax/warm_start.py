@@ -17,6 +17,9 @@ So it is not `--resume`'s exact continuation: replay and background set are youn
 written before the Adam moments were exported restore the parameters with Adam afresh.
 
     python -m imarl_jax.train --config C --set warm_start.from=runs/A [--set warm_start.step=N]
+
+A sweep's export holds its points' rows point-major (P points x S seeds); `warm_start.point=k`
+picks point k's rows (RUN/sweep.json lists the points; set the swept value itself with --set).
 """
 
 from __future__ import annotations
@@ -55,10 +58,25 @@ def resolve(config: Config) -> Config:
     e = config.train.num_envs
     if step % e:
         raise ConfigError(f"warm_start.step: {step} is not a multiple of train.num_envs ({e})")
+    points = _points(checkpoint.load_export(w.from_run, step if kept else None)["meta"]["seeds"])
+    if points > 1 and w.point is None:
+        raise ConfigError(f"warm_start.point: {w.from_run} is a sweep of {points} grid points; set warm_start.point "
+                          f"to one of 0..{points - 1} ({w.from_run}/sweep.json lists them)")
+    if w.point is not None and w.point >= points:
+        raise ConfigError(f"warm_start.point: {w.point} is out of range; {w.from_run} has {points} grid point(s) "
+                          f"(0..{points - 1})")
     if step >= config.train.total_steps:
         raise ConfigError(f"warm_start.step: {step} is out of range; must be < train.total_steps "
                           f"({config.train.total_steps})")
     return dataclasses.replace(config, warm_start=dataclasses.replace(w, step=int(step)))
+
+
+def _points(source_seeds) -> int:
+    """Grid points of a source whose rows are its seeds repeated point-major (1 for a plain run)."""
+    seeds = [int(s) for s in source_seeds]
+    per_point = len(dict.fromkeys(seeds))
+    points = len(seeds) // per_point
+    return points if seeds == seeds[:per_point] * points else 1
 
 
 def check_grid(trainer) -> None:
@@ -89,13 +107,16 @@ def apply(trainer, states, seeds: list[int], echo=print):
     """Seed-batched fresh `states` of `seeds` with the export's learning state put in (row by seed)."""
     w = trainer.config.warm_start
     export = checkpoint.load_export(w.from_run, w.step)
-    source_seeds = list(export["meta"]["seeds"])
-    missing = [s for s in seeds if s not in source_seeds]
+    source_seeds = [int(s) for s in export["meta"]["seeds"]]
+    points = _points(source_seeds)
+    per_point = source_seeds[:len(source_seeds) // points]
+    missing = [s for s in seeds if s not in per_point]
     if missing:
-        raise ConfigError(f"warm_start.from: seeds {missing} are not in {w.from_run} (its seeds: {source_seeds}; "
+        raise ConfigError(f"warm_start.from: seeds {missing} are not in {w.from_run} (its seeds: {per_point}; "
                           "set train.seed / --seeds to a subset)")
-    rows = [source_seeds.index(s) for s in seeds]
-    run = f"{w.from_run}@{w.step}"
+    offset = (w.point or 0) * len(per_point)
+    rows = [offset + per_point.index(s) for s in seeds]
+    run = f"{w.from_run}@{w.step}" + (f" point {w.point}" if w.point is not None else "")
     pick = lambda key: _rows(export[key], rows)  # noqa: E731
     policy = _restore(states.policy_params, pick("policy_params"), "policy parameters", run)
     refer = states.refer.replace(beta=pick("beta").astype(jnp.float32),

@@ -563,7 +563,7 @@ def test_warm_start_goes_on_from_a_light_export_and_refills_replay_first(irl_run
     """warm_start.from / .step: seed 1 of the IRL run goes on from its export at step 120 (parameters,
     Adam moments, scaling, ReF-ER state, counters restored; no replay), takes no policy update until
     replay holds start_size steps again, counts steps on from 120, and resumes from its own checkpoint
-    without the source."""
+    without the source; from a sweep's export `warm_start.point` picks the grid point's rows."""
     from imarl_jax import warm_start
     _, run_dir, _ = irl_run
     overrides = [*TINY_IRL, f"gcl.demos={irl_run[0].gcl.demos}", "train.seed=1", f"warm_start.from={run_dir}",
@@ -605,6 +605,25 @@ def test_warm_start_goes_on_from_a_light_export_and_refills_replay_first(irl_run
     fresh = warm_start.apply(dataclasses.replace(trainer, config=old_config),
                              train.init_states(trainer, [1]), [1], echo=said.append)
     assert int(fresh.policy_opt.count[0]) == 0 and "Adam starts afresh" in said[0]
+    # a sweep's export (rows point-major: 2 points x the run's seeds): warm_start.point picks the rows
+    sweep = tmp_path / "sweep"
+    shutil.copytree(run_dir, sweep, ignore=shutil.ignore_patterns("checkpoints"))
+    with np.load(sweep / "exports" / "120.npz") as f:
+        arrays = {k: f[k] for k in f.files}
+    meta = json.loads(str(arrays.pop("meta")))
+    arrays = {k: np.concatenate([v, v + 1 if k.startswith("policy_params/") else v]) for k, v in arrays.items()}
+    np.savez(sweep / "exports" / "120.npz", meta=np.array(json.dumps({**meta, "seeds": meta["seeds"] * 2})), **arrays)
+    with pytest.raises(cfg.ConfigError, match="is a sweep of 2 grid points; set warm_start.point"):
+        warm_start.resolve(cfg.from_dict(cfg.apply_overrides({}, [*overrides, f"warm_start.from={sweep}"])))
+    with pytest.raises(cfg.ConfigError, match="warm_start.point: 2 is out of range"):
+        warm_start.resolve(cfg.from_dict(cfg.apply_overrides({}, [*overrides, f"warm_start.from={sweep}",
+                                                                  "warm_start.point=2"])))
+    point_config = warm_start.resolve(cfg.from_dict(cfg.apply_overrides(
+        {}, [*overrides, f"warm_start.from={sweep}", "warm_start.point=1"])))
+    picked = warm_start.apply(dataclasses.replace(trainer, config=point_config), train.init_states(trainer, [1]), [1],
+                              echo=lambda *a: None)
+    for a, b in zip(jax.tree_util.tree_leaves(picked.policy_params), jax.tree_util.tree_leaves(export["policy_params"])):
+        np.testing.assert_allclose(np.asarray(a)[0], np.asarray(b)[1] + 1, rtol=1e-6)
     bad = {"warm_start.step=130": "no export at step 130 \\(kept: 120, 240\\)",
            "train.seed=5": None, f"warm_start.from={tmp_path}": "not a run directory"}
     for override, message in bad.items():
@@ -618,5 +637,7 @@ def test_warm_start_goes_on_from_a_light_export_and_refills_replay_first(irl_run
                 warm_start.resolve(c)
     with pytest.raises(cfg.ConfigError, match="warm_start.step: needs warm_start.from"):
         cfg.from_dict(cfg.apply_overrides({}, ["warm_start.step=120"]))
+    with pytest.raises(cfg.ConfigError, match="warm_start.point: needs warm_start.from"):
+        cfg.from_dict(cfg.apply_overrides({}, ["warm_start.point=1"]))
     latest = warm_start.resolve(cfg.from_dict(cfg.apply_overrides({}, [*overrides[:-2], "train.total_steps=400"])))
     assert latest.warm_start.step == 240

@@ -5,7 +5,8 @@
 # under setsid and returns at once; `watch` follows it; `stop` asks for the runner's clean stop
 # (SIGTERM: the chunk in flight, a checkpoint, the light export) and waits for it. No restore or
 # recompile between calls, unlike resume.sh. Every verb brings the light run directory back as
-# $OUT/NAME.tar (config, metrics, summary, export.npz; no checkpoints) and the log as $OUT/NAME.log.
+# $OUT/NAME.tar (config, metrics, summary, export.npz; no checkpoints), its exports/ as
+# $OUT/NAME.exports_K.tar (parts under 15 MB; untar all beside NAME.tar) and the log as $OUT/NAME.log.
 #
 #   bash benchmarks/device/detached.sh start RUN_DIR [python -m imarl_jax.train arguments ...]
 #   bash benchmarks/device/detached.sh watch RUN_DIR SECONDS   # returns early when the run ends
@@ -28,7 +29,20 @@ for (p, s), r in sorted(rows.items()):
     print(f"point {p} seed {s}: " + " ".join(f"{k}={r[k]:.4g}" for k in keys if isinstance(r.get(k), (int, float))))
 EOF
   if [ -d "$run" ] && [ -n "$OUT" ]; then
-    tar cf "$OUT/$name.tar" --exclude=checkpoints -C "$run" . && cp "$log" "$OUT/$name.log" 2>/dev/null
+    # A call brings back files of at most 16 MiB: the exports (about 1.2 MB per Hopper checkpoint of
+    # 4 seeds) go in parts NAME.exports_K.tar of under 15 MB each beside NAME.tar (the rest).
+    tar cf "$OUT/$name.tar" --exclude=checkpoints --exclude=exports -C "$run" . && cp "$log" "$OUT/$name.log" 2>/dev/null
+    rm -f "$OUT/$name".exports_*.tar
+    [ -d "$run/exports" ] && (cd "$run" && ls exports | sort -n | python3 -c "
+import os, subprocess, sys
+parts, size = [[]], 0
+for f in sys.stdin.read().split():
+    n = os.path.getsize('exports/' + f)
+    if parts[-1] and size + n > 15_000_000: parts.append([]); size = 0
+    parts[-1].append('exports/' + f); size += n
+for k, files in enumerate(parts):
+    subprocess.run(['tar', 'cf', sys.argv[1] + f'.exports_{k}.tar', *files], check=True)
+" "$OUT/$name")
   fi
   return 0
 }
