@@ -139,7 +139,7 @@ def run(config: Config, out_dir: str, num_seeds: int = 1, resume: bool = False, 
 
     ensure_demos(config, echo)
     if not resume:
-        config = warm_start.resolve(config)  # config.yaml records the start step
+        config = warm_start.resolve(config, points)  # config.yaml records the start step
     trainer = make_train(config)
     demos = trainer.demo_data()
     tc = config.train
@@ -176,7 +176,7 @@ def run(config: Config, out_dir: str, num_seeds: int = 1, resume: bool = False, 
                 json.dump({"points": points, "seeds": base_seeds}, f, indent=1)
         state = init_states(trainer, element_seeds, hp)
         if config.warm_start.from_run is not None:
-            state = warm_start.apply(trainer, state, element_seeds, echo)
+            state = warm_start.apply(trainer, state, element_seeds, echo, points=len(points))
     if mesh is not None:
         state, hp = shard(state, mesh), shard(hp, mesh)
     seeds = element_seeds

@@ -20,11 +20,13 @@ written before the Adam moments were exported restore the parameters with Adam a
 
 A sweep's export holds its points' rows point-major (P points x S seeds); `warm_start.point=k`
 picks point k's rows (RUN/sweep.json lists the points; set the swept value itself with --set).
+A sweep goes on from a sweep of the same grid points (its `grid.json`) point by point.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 
 import jax
@@ -37,10 +39,10 @@ from imarl_jax import checkpoint
 from imarl_jax.config import Config
 
 
-def resolve(config: Config) -> Config:
+def resolve(config: Config, grid: list[dict] | None = None) -> Config:
     """`config` with `warm_start.step` filled in (the source's latest export when unset) and the
     source checked, so that the saved config.yaml says where the run started (and a `--resume`
-    needs neither the source nor its export)."""
+    needs neither the source nor its export). `grid`: this run's grid points, if a sweep."""
     w = config.warm_start
     if w.from_run is None:
         return config
@@ -58,8 +60,17 @@ def resolve(config: Config) -> Config:
     e = config.train.num_envs
     if step % e:
         raise ConfigError(f"warm_start.step: {step} is not a multiple of train.num_envs ({e})")
+    points_here = len(grid or [{}])
     points = _points(checkpoint.load_export(w.from_run, step if kept else None)["meta"]["seeds"])
-    if points > 1 and w.point is None:
+    if points_here > 1:
+        if w.point is not None:
+            raise ConfigError(f"warm_start.point: this run is a sweep of {points_here} grid points, which go on from "
+                              f"{w.from_run}'s points one by one; drop warm_start.point")
+        source_grid = _source_grid(w.from_run)
+        if source_grid != grid:
+            raise ConfigError(f"warm_start.from: this sweep's grid points {grid} are not those of {w.from_run} "
+                              f"({source_grid or 'not a sweep'}); a sweep goes on from a sweep of the same points")
+    elif points > 1 and w.point is None:
         raise ConfigError(f"warm_start.point: {w.from_run} is a sweep of {points} grid points; set warm_start.point "
                           f"to one of 0..{points - 1} ({w.from_run}/sweep.json lists them)")
     if w.point is not None and w.point >= points:
@@ -69,6 +80,14 @@ def resolve(config: Config) -> Config:
         raise ConfigError(f"warm_start.step: {step} is out of range; must be < train.total_steps "
                           f"({config.train.total_steps})")
     return dataclasses.replace(config, warm_start=dataclasses.replace(w, step=int(step)))
+
+
+def _source_grid(run_dir: str) -> list[dict] | None:
+    path = os.path.join(run_dir, "grid.json")
+    if not os.path.exists(path):
+        return None
+    with open(path) as f:
+        return json.load(f)["points"]
 
 
 def _points(source_seeds) -> int:
@@ -103,19 +122,20 @@ def _restore(target, source, what: str, run: str):
     return serialization.from_state_dict(target, traverse_util.unflatten_dict(cast, sep="/"))
 
 
-def apply(trainer, states, seeds: list[int], echo=print):
-    """Seed-batched fresh `states` of `seeds` with the export's learning state put in (row by seed)."""
+def apply(trainer, states, seeds: list[int], echo=print, points: int = 1):
+    """Seed-batched fresh `states` of `seeds` with the export's learning state put in (row by seed;
+    with `points` > 1, a sweep's point-major batch, point by point from the source's same points)."""
     w = trainer.config.warm_start
     export = checkpoint.load_export(w.from_run, w.step)
     source_seeds = [int(s) for s in export["meta"]["seeds"]]
-    points = _points(source_seeds)
-    per_point = source_seeds[:len(source_seeds) // points]
+    per_point = source_seeds[:len(source_seeds) // _points(source_seeds)]
     missing = [s for s in seeds if s not in per_point]
     if missing:
         raise ConfigError(f"warm_start.from: seeds {missing} are not in {w.from_run} (its seeds: {per_point}; "
                           "set train.seed / --seeds to a subset)")
-    offset = (w.point or 0) * len(per_point)
-    rows = [offset + per_point.index(s) for s in seeds]
+    per_point_here = len(seeds) // points
+    rows = [((w.point or 0) if points == 1 else i // per_point_here) * len(per_point) + per_point.index(s)
+            for i, s in enumerate(seeds)]
     run = f"{w.from_run}@{w.step}" + (f" point {w.point}" if w.point is not None else "")
     pick = lambda key: _rows(export[key], rows)  # noqa: E731
     policy = _restore(states.policy_params, pick("policy_params"), "policy parameters", run)

@@ -563,7 +563,8 @@ def test_warm_start_goes_on_from_a_light_export_and_refills_replay_first(irl_run
     """warm_start.from / .step: seed 1 of the IRL run goes on from its export at step 120 (parameters,
     Adam moments, scaling, ReF-ER state, counters restored; no replay), takes no policy update until
     replay holds start_size steps again, counts steps on from 120, and resumes from its own checkpoint
-    without the source; from a sweep's export `warm_start.point` picks the grid point's rows."""
+    without the source; from a sweep's export `warm_start.point` picks the grid point's rows, and a
+    sweep goes on from one of the same points point by point."""
     from imarl_jax import warm_start
     _, run_dir, _ = irl_run
     overrides = [*TINY_IRL, f"gcl.demos={irl_run[0].gcl.demos}", "train.seed=1", f"warm_start.from={run_dir}",
@@ -624,6 +625,23 @@ def test_warm_start_goes_on_from_a_light_export_and_refills_replay_first(irl_run
                               echo=lambda *a: None)
     for a, b in zip(jax.tree_util.tree_leaves(picked.policy_params), jax.tree_util.tree_leaves(export["policy_params"])):
         np.testing.assert_allclose(np.asarray(a)[0], np.asarray(b)[1] + 1, rtol=1e-6)
+    # a sweep goes on from a sweep of the same points, point by point
+    grid = [{"vracer.learning_rate": 1e-4}, {"vracer.learning_rate": 3e-4}]
+    with open(sweep / "grid.json", "w") as f:
+        json.dump({"points": grid, "seeds": meta["seeds"]}, f)
+    sweep_overrides = [*overrides, f"warm_start.from={sweep}"]
+    sweep_config = warm_start.resolve(cfg.from_dict(cfg.apply_overrides({}, sweep_overrides)), grid)
+    point_configs = [cfg.from_dict(cfg.apply_overrides({}, [*sweep_overrides, f"vracer.learning_rate={p['vracer.learning_rate']}"]))
+                     for p in grid]
+    hp = train.batch_hparams([train.hparams_of(c) for c in point_configs], 1)
+    both = warm_start.apply(dataclasses.replace(trainer, config=sweep_config), train.init_states(trainer, [1, 1], hp),
+                            [1, 1], echo=lambda *a: None, points=2)
+    for a, b in zip(jax.tree_util.tree_leaves(both.policy_params), jax.tree_util.tree_leaves(export["policy_params"])):
+        np.testing.assert_allclose(np.asarray(a), np.stack([np.asarray(b)[1], np.asarray(b)[1] + 1]), rtol=1e-6)
+    with pytest.raises(cfg.ConfigError, match="this sweep's grid points .* are not those of"):
+        warm_start.resolve(cfg.from_dict(cfg.apply_overrides({}, sweep_overrides)), grid[::-1])
+    with pytest.raises(cfg.ConfigError, match="drop warm_start.point"):
+        warm_start.resolve(cfg.from_dict(cfg.apply_overrides({}, [*sweep_overrides, "warm_start.point=0"])), grid)
     bad = {"warm_start.step=130": "no export at step 130 \\(kept: 120, 240\\)",
            "train.seed=5": None, f"warm_start.from={tmp_path}": "not a run directory"}
     for override, message in bad.items():
