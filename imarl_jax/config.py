@@ -183,7 +183,7 @@ class WarmStartConfig:
     step: int | None = spec(None, low=0, doc="which export (exports/<step>.npz; default: the latest); the run's "
                             "environment steps continue from it")
     point: int | None = spec(None, low=0, doc="which grid point of a sweep source (its rows are point-major: "
-                             "RUN/sweep.json lists the points); needed when the source has several")
+                             "RUN/grid.json lists the points); needed when the source has several")
 
 
 @dataclasses.dataclass(frozen=True)

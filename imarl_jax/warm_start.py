@@ -18,9 +18,9 @@ written before the Adam moments were exported restore the parameters with Adam a
 
     python -m imarl_jax.train --config C --set warm_start.from=runs/A [--set warm_start.step=N]
 
-A sweep's export holds its points' rows point-major (P points x S seeds); `warm_start.point=k`
-picks point k's rows (RUN/sweep.json lists the points; set the swept value itself with --set).
-A sweep goes on from a sweep of the same grid points (its `grid.json`) point by point.
+A sweep's export holds its points' rows point-major (P points x S seeds; RUN/grid.json lists the
+points); `warm_start.point=k` picks point k's rows (set the swept value itself with --set). A sweep
+goes on from a sweep of the same grid points point by point.
 """
 
 from __future__ import annotations
@@ -61,7 +61,7 @@ def resolve(config: Config, grid: list[dict] | None = None) -> Config:
     if step % e:
         raise ConfigError(f"warm_start.step: {step} is not a multiple of train.num_envs ({e})")
     points_here = len(grid or [{}])
-    points = _points(checkpoint.load_export(w.from_run, step if kept else None)["meta"]["seeds"])
+    points = len(_source_grid(w.from_run) or [{}])
     if points_here > 1:
         if w.point is not None:
             raise ConfigError(f"warm_start.point: this run is a sweep of {points_here} grid points, which go on from "
@@ -72,7 +72,7 @@ def resolve(config: Config, grid: list[dict] | None = None) -> Config:
                               f"({source_grid or 'not a sweep'}); a sweep goes on from a sweep of the same points")
     elif points > 1 and w.point is None:
         raise ConfigError(f"warm_start.point: {w.from_run} is a sweep of {points} grid points; set warm_start.point "
-                          f"to one of 0..{points - 1} ({w.from_run}/sweep.json lists them)")
+                          f"to one of 0..{points - 1} ({w.from_run}/grid.json lists them)")
     if w.point is not None and w.point >= points:
         raise ConfigError(f"warm_start.point: {w.point} is out of range; {w.from_run} has {points} grid point(s) "
                           f"(0..{points - 1})")
@@ -83,19 +83,12 @@ def resolve(config: Config, grid: list[dict] | None = None) -> Config:
 
 
 def _source_grid(run_dir: str) -> list[dict] | None:
+    """The grid points of a sweep run (its `grid.json`, written by runner.run); None for a plain run."""
     path = os.path.join(run_dir, "grid.json")
     if not os.path.exists(path):
         return None
     with open(path) as f:
         return json.load(f)["points"]
-
-
-def _points(source_seeds) -> int:
-    """Grid points of a source whose rows are its seeds repeated point-major (1 for a plain run)."""
-    seeds = [int(s) for s in source_seeds]
-    per_point = len(dict.fromkeys(seeds))
-    points = len(seeds) // per_point
-    return points if seeds == seeds[:per_point] * points else 1
 
 
 def check_grid(trainer) -> None:
@@ -128,7 +121,7 @@ def apply(trainer, states, seeds: list[int], echo=print, points: int = 1):
     w = trainer.config.warm_start
     export = checkpoint.load_export(w.from_run, w.step)
     source_seeds = [int(s) for s in export["meta"]["seeds"]]
-    per_point = source_seeds[:len(source_seeds) // _points(source_seeds)]
+    per_point = source_seeds[:len(source_seeds) // len(_source_grid(w.from_run) or [{}])]
     missing = [s for s in seeds if s not in per_point]
     if missing:
         raise ConfigError(f"warm_start.from: seeds {missing} are not in {w.from_run} (its seeds: {per_point}; "

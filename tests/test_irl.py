@@ -614,6 +614,9 @@ def test_warm_start_goes_on_from_a_light_export_and_refills_replay_first(irl_run
     meta = json.loads(str(arrays.pop("meta")))
     arrays = {k: np.concatenate([v, v + 1 if k.startswith("policy_params/") else v]) for k, v in arrays.items()}
     np.savez(sweep / "exports" / "120.npz", meta=np.array(json.dumps({**meta, "seeds": meta["seeds"] * 2})), **arrays)
+    grid = [{"vracer.learning_rate": 1e-4}, {"vracer.learning_rate": 3e-4}]
+    with open(sweep / "grid.json", "w") as f:
+        json.dump({"points": grid, "seeds": meta["seeds"]}, f)
     with pytest.raises(cfg.ConfigError, match="is a sweep of 2 grid points; set warm_start.point"):
         warm_start.resolve(cfg.from_dict(cfg.apply_overrides({}, [*overrides, f"warm_start.from={sweep}"])))
     with pytest.raises(cfg.ConfigError, match="warm_start.point: 2 is out of range"):
@@ -626,9 +629,6 @@ def test_warm_start_goes_on_from_a_light_export_and_refills_replay_first(irl_run
     for a, b in zip(jax.tree_util.tree_leaves(picked.policy_params), jax.tree_util.tree_leaves(export["policy_params"])):
         np.testing.assert_allclose(np.asarray(a)[0], np.asarray(b)[1] + 1, rtol=1e-6)
     # a sweep goes on from a sweep of the same points, point by point
-    grid = [{"vracer.learning_rate": 1e-4}, {"vracer.learning_rate": 3e-4}]
-    with open(sweep / "grid.json", "w") as f:
-        json.dump({"points": grid, "seeds": meta["seeds"]}, f)
     sweep_overrides = [*overrides, f"warm_start.from={sweep}"]
     sweep_config = warm_start.resolve(cfg.from_dict(cfg.apply_overrides({}, sweep_overrides)), grid)
     point_configs = [cfg.from_dict(cfg.apply_overrides({}, [*sweep_overrides, f"vracer.learning_rate={p['vracer.learning_rate']}"]))
