@@ -24,7 +24,9 @@ while the other seeds' rewards, learned from the same demonstrations, still tell
 Neither uses the environment's reward; `return_mean` (and rotation on the swarm) are printed for
 the reader, not used.
 
-Prints one JSON line per candidate, then one per group with its pick.
+Prints one JSON line per candidate, then one per group with its pick; a pick's line also gives, for
+a reader validating the jury on a task whose reward is known, the pick's and the group's best
+`return_mean` and `rank_correlation` (Spearman) between `jury_score` and `return_mean` over the group.
 """
 
 from __future__ import annotations
@@ -150,6 +152,25 @@ def jury_scores(returns: np.ndarray, demo_returns: np.ndarray) -> np.ndarray:
     return ((returns - np.asarray(demo_returns, np.float64)[:, None]) / spread).mean(axis=0)
 
 
+def rank_correlation(a: Sequence[float], b: Sequence[float]) -> float | None:
+    """Spearman's rho (Pearson's r of the ranks, ties sharing their mean rank); None where it is
+    undefined (fewer than three values, or one list constant)."""
+    def ranks(x):
+        x = np.asarray(x, np.float64)
+        order = np.argsort(x, kind="stable")
+        r = np.empty(len(x))
+        r[order] = np.arange(len(x), dtype=np.float64)
+        for value in np.unique(x):  # ties: their mean rank
+            r[x == value] = r[x == value].mean()
+        return r
+    if len(a) < 3:
+        return None
+    ra, rb = ranks(a), ranks(b)
+    if ra.std() == 0 or rb.std() == 0:
+        return None
+    return float(np.corrcoef(ra, rb)[0, 1])
+
+
 def select(reward_runs: Sequence[str], candidate_runs: Sequence[str], episodes: int = 10,
            key: int = 12345) -> tuple[list[dict], list[dict]]:
     """(one report per candidate policy, one pick per group of candidates on the same reward)."""
@@ -176,8 +197,12 @@ def select(reward_runs: Sequence[str], candidate_runs: Sequence[str], episodes: 
     picks = []
     for trained_on, members in groups.items():
         best = max(members, key=lambda r: r["jury_score"])
+        # For the reader who has the environment's reward (validation), not used by the pick.
+        truth = [r["return_mean"] for r in members]
         picks.append({"group": trained_on, "candidates": len(members), "pick": {"run": best["run"], "seed": best["seed"]},
-                      "jury_score": best["jury_score"]})
+                      "jury_score": best["jury_score"], "pick_return_mean": best["return_mean"],
+                      "best_return_mean": max(truth),
+                      "rank_correlation": rank_correlation([r["jury_score"] for r in members], truth)})
     return reports, picks
 
 

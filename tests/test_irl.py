@@ -498,6 +498,20 @@ def test_program_allocates_nothing_replay_sized_beyond_the_state(tmp_path):
     assert memory.temp_size_in_bytes < 0.5 * obs_bytes, (memory.temp_size_in_bytes, obs_bytes)
 
 
+def test_rank_correlation_is_spearman_with_ties_and_none_where_undefined():
+    """The pick's `rank_correlation` against scipy's float64 Spearman, ties included."""
+    from scipy import stats
+    from imarl_jax import selection
+    rng = np.random.default_rng(0)
+    for a, b in [(rng.normal(size=40), rng.normal(size=40)),
+                 (rng.integers(0, 4, 30).astype(float), rng.integers(0, 3, 30).astype(float)),
+                 ([1.0, 2.0, 3.0], [3.0, 1.0, 2.0])]:
+        assert selection.rank_correlation(a, b) == pytest.approx(stats.spearmanr(a, b).statistic, abs=1e-12)
+    assert selection.rank_correlation([1.0, 2.0, 3.0, 4.0], [2.0, 4.0, 6.0, 9.0]) == pytest.approx(1.0)
+    assert selection.rank_correlation([1.0, 2.0], [2.0, 1.0]) is None
+    assert selection.rank_correlation([1.0, 1.0, 1.0], [1.0, 2.0, 3.0]) is None
+
+
 def test_selection_scores_every_policy_under_every_seed_reward_and_picks_per_reward(irl_run, tmp_path, capsys):
     """`imarl_jax.selection`: each candidate's episodes scored under each juror's reward equal a
     brute force (recorded rollout + `imarl_jax.reward`), the jury score is the float64 mean of the
@@ -527,6 +541,9 @@ def test_selection_scores_every_policy_under_every_seed_reward_and_picks_per_rew
     assert [p["group"] for p in picks] == jurors and [p["candidates"] for p in picks] == [1, 2]
     best = max(reports[1:], key=lambda r: r["jury_score"])
     assert picks[1]["pick"] == {"run": best["run"], "seed": best["seed"]}
+    assert picks[1]["pick_return_mean"] == best["return_mean"]
+    assert picks[1]["best_return_mean"] == max(r["return_mean"] for r in reports[1:])
+    assert picks[1]["rank_correlation"] is None  # two candidates: undefined
     # The CLI prints the same lines; a run that learned no reward cannot judge.
     selection.main(["--rewards", run_dir, "--candidates", run_dir, "--episodes", "2"])
     lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
