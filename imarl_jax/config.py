@@ -79,6 +79,9 @@ class VracerConfig:
     distribution: str = spec("clipped_normal", choices=("clipped_normal", "normal", "squashed_normal"))
     initial_std: float = spec(0.5, low=0.0, low_open=True,
                               doc="sigma0 as a fraction of the action half-range (swarm: 2 degrees = half of 4)")
+    max_std: float | None = spec(None, low=0.0, low_open=True,
+                                 doc="upper bound on the policy std, in initial_std's units (not in SPEC; "
+                                 "none: unbounded; RESULTS session 39: every Walker2d IRL fall came with the std climbing)")
     log_rho_clip: float = spec(7.0, low=0.0, low_open=True)
     mean_penalty: float = spec(0.0, low=0.0, doc="lambda of a loss on a policy mean outside the action box "
                                "(not in SPEC; 0 = off): lambda sum_a max(0, |m - centre| / half_range - 1)^2")
@@ -205,6 +208,9 @@ class Config:
         if self.vracer.mean_penalty and self.vracer.distribution == "squashed_normal":
             raise ConfigError("vracer.mean_penalty: only for a mean in action units (clipped_normal or normal); "
                               "the squashed normal's mean lives before the tanh")
+        if self.vracer.max_std is not None and self.vracer.max_std < self.vracer.initial_std:
+            raise ConfigError(f"vracer.max_std: must be at least vracer.initial_std ({self.vracer.initial_std}), "
+                              f"got {self.vracer.max_std}")
         if self.reward.init_policy and self.reward.from_run is None:
             raise ConfigError("reward.init_policy: needs reward.from (the run whose policy starts this one)")
         if self.warm_start.point is not None and self.warm_start.from_run is None:

@@ -53,6 +53,7 @@ class PolicyValue(nn.Module):
     action_low: float   # the box whose centre offsets the mean (for the squashed normal: u's, [-1, 1])
     action_high: float
     initial_std: float  # sigma0 in the units of the mean
+    max_std: float | None = None  # a cap on the std, same units (None: unbounded)
     widths: Sequence[int] = (128, 128)
     output_scale: float = 1e-3
     neighbour_features: int = 0
@@ -69,6 +70,8 @@ class PolicyValue(nn.Module):
         x = out[..., 1 + self.act_dim:]
         # 2 sigma0 * 0.5 (x + sqrt(1 + x^2)) is sigma0 at x = 0, positive and ~linear for large x.
         std = 2 * self.initial_std * 0.5 * (x + jnp.sqrt(1 + x * x))
+        if self.max_std is not None:  # a hard cap: past it the gradient moves the mean only
+            std = jnp.minimum(std, self.max_std)
         return value, mean, std
 
 

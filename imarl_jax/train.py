@@ -640,12 +640,13 @@ def make_train(config: Config, load_data: bool = True) -> Trainer:
     if v.distribution == "squashed_normal":
         # Mean and std live in u = atanh((a - centre) / half_range): the box centre is u = 0, and near
         # it a u-std of sigma0 is sigma0 half-widths of action (as the other kinds start).
-        mean_box, std0 = (-1.0, 1.0), v.initial_std
+        mean_box, std0, std_cap = (-1.0, 1.0), v.initial_std, v.max_std
     else:
         mean_box, std0 = (env.action_low, env.action_high), v.initial_std * half_range
+        std_cap = None if v.max_std is None else v.max_std * half_range
     network = networks.PolicyValue(
         act_dim=env.act_dim, action_low=mean_box[0], action_high=mean_box[1],
-        initial_std=std0,
+        initial_std=std0, max_std=std_cap,
         widths=(config.networks.policy_width,) * config.networks.policy_depth,
         output_scale=config.networks.output_scale,
         neighbour_features=env.neighbour_features if encodes_neighbours else 0,

@@ -84,3 +84,26 @@ def test_the_initial_policy_explores_sigma0_half_widths_in_any_box(kind):
     spread = float(jnp.std(actions)) / half_range
     assert 0.38 < spread < 0.52, spread  # 0.5 less what clipping or tanh takes off
     np.testing.assert_allclose(float(jnp.mean(actions)) / half_range, 0.0, atol=0.02)
+
+
+def test_max_std_caps_the_policy_std_and_leaves_it_alone_below_the_cap():
+    """`vracer.max_std` (in initial_std's units, so times the half-range on MuJoCo's box): a std
+    head driven far up stops at the cap, mean and value untouched; below it nothing changes."""
+    base = {"env": {"name": "swarm", "num_fish": 6, "num_neighbours": 3}, "vracer": {"initial_std": 0.5}}
+    capped = cfg.from_dict({**base, "vracer": {"initial_std": 0.5, "max_std": 0.8}})
+    free, cap = train.make_train(cfg.from_dict(base), load_data=False), train.make_train(capped, load_data=False)
+    env = free.env
+    obs = jax.random.normal(jax.random.PRNGKey(0), (env.num_agents, env.obs_dim))
+    params = free.network.init(jax.random.PRNGKey(1), obs)
+    half_range = 0.5 * (env.action_high - env.action_low)
+    v0, m0, s0 = free.network.apply(params, obs)
+    v1, m1, s1 = cap.network.apply(params, obs)
+    np.testing.assert_array_equal(s1, s0)  # at initialisation the std is sigma0, under the cap
+    big = jax.tree_util.tree_map(lambda p: 1e4 * p, params)  # x large: the uncapped std grows ~linearly
+    _, m0, s0 = free.network.apply(big, obs)
+    v1, m1, s1 = cap.network.apply(big, obs)
+    assert float(jnp.max(s0)) > 2 * 0.8 * half_range
+    np.testing.assert_allclose(s1, np.minimum(np.asarray(s0), 0.8 * half_range), rtol=1e-6)
+    np.testing.assert_array_equal(m1, m0)
+    with pytest.raises(cfg.ConfigError, match="vracer.max_std: must be at least vracer.initial_std"):
+        cfg.from_dict({"vracer": {"initial_std": 0.5, "max_std": 0.2}})
