@@ -81,7 +81,7 @@ class VracerConfig:
                               doc="sigma0 as a fraction of the action half-range (swarm: 2 degrees = half of 4)")
     max_std: float | None = spec(None, low=0.0, low_open=True,
                                  doc="upper bound on the policy std, in initial_std's units (not in SPEC; "
-                                 "none: unbounded; RESULTS session 39: every Walker2d IRL fall came with the std climbing)")
+                                 "none: unbounded; RESULTS session 39: a cap did not keep Walker2d's IRL gait)")
     log_rho_clip: float = spec(7.0, low=0.0, low_open=True)
     mean_penalty: float = spec(0.0, low=0.0, doc="lambda of a loss on a policy mean outside the action box "
                                "(not in SPEC; 0 = off): lambda sum_a max(0, |m - centre| / half_range - 1)^2")
