@@ -61,12 +61,12 @@ def resolve(config: Config, grid: list[dict] | None = None) -> Config:
     if step % e:
         raise ConfigError(f"warm_start.step: {step} is not a multiple of train.num_envs ({e})")
     points_here = len(grid or [{}])
-    points = len(_source_grid(w.from_run) or [{}])
+    source_grid = _source_grid(w.from_run)
+    points = len(source_grid or [{}])
     if points_here > 1:
         if w.point is not None:
             raise ConfigError(f"warm_start.point: this run is a sweep of {points_here} grid points, which go on from "
                               f"{w.from_run}'s points one by one; drop warm_start.point")
-        source_grid = _source_grid(w.from_run)
         if source_grid != grid:
             raise ConfigError(f"warm_start.from: this sweep's grid points {grid} are not those of {w.from_run} "
                               f"({source_grid or 'not a sweep'}); a sweep goes on from a sweep of the same points")
