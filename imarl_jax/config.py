@@ -111,6 +111,9 @@ class NetworkConfig:
                                doc="the same choice for GCL's reward network (swarm only)")
     encoder_width: int = spec(64, low=1)
     encoder_depth: int = spec(2, low=1)
+    separate_value: bool = spec(False, doc="false: SPEC 3's one network for V, mean and std; true (not in SPEC): "
+                                           "V from a second network of the same shape, so that the value "
+                                           "loss does not move the policy's hidden layers")
 
 
 @dataclasses.dataclass(frozen=True)

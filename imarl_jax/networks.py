@@ -48,7 +48,10 @@ class NeighbourEncoder(nn.Module):
 
 class PolicyValue(nn.Module):
     """obs [..., D] -> (value [...], mean [..., A], std [..., A]). With `neighbour_features` F > 0
-    the observation first goes through a `NeighbourEncoder` of `encoder_widths`."""
+    the observation first goes through a `NeighbourEncoder` of `encoder_widths`. With `separate_value`
+    (not in SPEC 3) V comes from a second encoder and MLP of the same shapes: the value loss then has
+    no gradient on the policy's layers (a value re-fitting to a new reward scale moved the policy's
+    std and mean through the shared layers; RESULTS, session 40)."""
     act_dim: int
     action_low: float   # the box whose centre offsets the mean (for the squashed normal: u's, [-1, 1])
     action_high: float
@@ -58,16 +61,25 @@ class PolicyValue(nn.Module):
     output_scale: float = 1e-3
     neighbour_features: int = 0
     encoder_widths: Sequence[int] = (64, 64)
+    separate_value: bool = False
 
     @nn.compact
     def __call__(self, obs):
+        features = obs
         if self.neighbour_features:
-            obs = NeighbourEncoder(self.neighbour_features, self.encoder_widths)(obs)
-        h = MLP(self.widths)(obs)
-        out = nn.Dense(1 + 2 * self.act_dim, kernel_init=_scaled_init(self.output_scale))(h)
-        value = out[..., 0]
-        mean = out[..., 1:1 + self.act_dim] + 0.5 * (self.action_low + self.action_high)
-        x = out[..., 1 + self.act_dim:]
+            features = NeighbourEncoder(self.neighbour_features, self.encoder_widths)(obs)
+        h = MLP(self.widths)(features)
+        v = 0 if self.separate_value else 1  # output units for V in the shared head
+        out = nn.Dense(v + 2 * self.act_dim, kernel_init=_scaled_init(self.output_scale))(h)
+        if self.separate_value:
+            if self.neighbour_features:
+                obs = NeighbourEncoder(self.neighbour_features, self.encoder_widths, name="value_encoder")(obs)
+            h_value = MLP(self.widths, name="value_mlp")(obs)
+            value = nn.Dense(1, kernel_init=_scaled_init(self.output_scale), name="value_head")(h_value)[..., 0]
+        else:
+            value = out[..., 0]
+        mean = out[..., v:v + self.act_dim] + 0.5 * (self.action_low + self.action_high)
+        x = out[..., v + self.act_dim:]
         # 2 sigma0 * 0.5 (x + sqrt(1 + x^2)) is sigma0 at x = 0, positive and ~linear for large x.
         std = 2 * self.initial_std * 0.5 * (x + jnp.sqrt(1 + x * x))
         if self.max_std is not None:  # a hard cap: past it the gradient moves the mean only

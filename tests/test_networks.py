@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from envs import swarm
+from flax import traverse_util
 from imarl_jax import config as cfg
 from imarl_jax import distributions, networks, train
 
@@ -107,3 +108,42 @@ def test_max_std_caps_the_policy_std_and_leaves_it_alone_below_the_cap():
     np.testing.assert_array_equal(m1, m0)
     with pytest.raises(cfg.ConfigError, match="vracer.max_std: must be at least vracer.initial_std"):
         cfg.from_dict({"vracer": {"initial_std": 0.5, "max_std": 0.2}})
+
+
+@pytest.mark.parametrize("encoder", ["mlp", "neighbours"])
+def test_separate_value_keeps_the_value_loss_off_the_policy_layers(encoder):
+    """`networks.separate_value`: V comes from its own layers, so a value loss has a zero gradient on
+    every parameter that sets the mean and std, and a policy loss none on V's; the default keeps
+    SPEC 3's single network (the value gradient reaches the shared layers)."""
+    base = {"env": {"name": "swarm", "num_fish": 6, "num_neighbours": 3},
+            "networks": {"policy_encoder": encoder}}
+    shared = train.make_train(cfg.from_dict(base), load_data=False)
+    split = train.make_train(cfg.from_dict({**base, "networks": {**base["networks"], "separate_value": True}}),
+                             load_data=False)
+    env = shared.env
+    obs = jax.random.normal(jax.random.PRNGKey(0), (env.num_agents, env.obs_dim))
+    flat = lambda tree: traverse_util.flatten_dict(tree["params"], sep="/")  # noqa: E731
+
+    def grads(network, params, part):
+        def loss(p):
+            value, mean, std = network.apply(p, obs)
+            return jnp.sum(value ** 2) if part == "value" else jnp.sum(mean ** 2 + std ** 2)
+        return flat(jax.grad(loss)(params))
+
+    params = split.network.init(jax.random.PRNGKey(1), obs)
+    value_grads, policy_grads = grads(split.network, params, "value"), grads(split.network, params, "policy")
+    value_side = {k for k in value_grads if k.split("/")[0] in ("value_encoder", "value_mlp", "value_head")}
+    assert value_side and value_side != set(value_grads)
+    assert {k.split("/")[0] for k in value_side} == ({"value_mlp", "value_head"} if encoder == "mlp"
+                                                     else {"value_encoder", "value_mlp", "value_head"})
+    for k, g in value_grads.items():
+        assert (float(jnp.max(jnp.abs(g))) > 0) == (k in value_side), k
+    for k, g in policy_grads.items():
+        assert (float(jnp.max(jnp.abs(g))) > 0) == (k not in value_side), k
+    value, mean, std = split.network.apply(params, obs)
+    assert value.shape == (env.num_agents,) and mean.shape == std.shape == (env.num_agents, env.act_dim)
+    # SPEC's single network: the value loss moves the shared hidden layers
+    shared_params = shared.network.init(jax.random.PRNGKey(1), obs)
+    shared_value_grads = grads(shared.network, shared_params, "value")
+    hidden = [k for k in shared_value_grads if k.startswith("MLP_0/")]
+    assert hidden and all(float(jnp.max(jnp.abs(shared_value_grads[k]))) > 0 for k in hidden)
