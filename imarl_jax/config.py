@@ -90,6 +90,12 @@ class VracerConfig:
                                    "or frozen; not in SPEC; 1 = off); returns in the metrics stay unscaled. Why: "
                                    "ReF-ER's KL term does not scale with the reward, and a learned reward of "
                                    "0.02 per step leaves it dominant (RESULTS session 27)")
+    reward_offset: float = spec(0.0, doc="constant added to the reward that replay stores for the policy, before "
+                                "reward_scale (not in SPEC; 0 = off): a survival bonus on tasks that terminate. "
+                                "Why: GCL's objective does not see a constant per step when every trajectory has "
+                                "the full length, so on Walker2d the learned reward's survival bonus drifts to "
+                                "~0 with 30% of steps negative, and falling costs the policy nothing "
+                                "(RESULTS session 40)")
     value_warmup: int = spec(0, low=0,
                              doc="first policy updates that train the value only, the policy held by a full-weight "
                                  "KL to the behaviour (not in SPEC; 0 = off). Why: a cloned policy's first steps "

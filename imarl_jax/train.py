@@ -337,7 +337,7 @@ class Trainer:
         else:
             final_value, env_state, obs = episode_ends(env_state)
         policy_reward = self._replay_reward(state, scaled, action, reward)
-        mem = replay.insert(state.replay, scaled, action, mean, std, hp.vracer.reward_scale * policy_reward, value,
+        mem = replay.insert(state.replay, scaled, action, mean, std, self._policy_reward_rows(policy_reward, hp), value,
                             terminated, truncated, next_scaled, final_value, row=step % state.replay.rows)  # == cursor
         tracker, metrics = self._track(state.episodes, state.metrics, reward, info, done, state.env_steps + e,
                                        learned_reward=policy_reward)
@@ -507,6 +507,11 @@ class Trainer:
         return gcl.update(g, key, hp.gcl, self.reward_fn, self.reward_optimizer, demos, rescale,
                           cfg.demo_batch, cfg.background_batch, cfg.pooling, self.negative_batch)
 
+    @staticmethod
+    def _policy_reward_rows(reward, hp: HParams):
+        """What replay stores for the policy: `vracer.reward_scale` x (reward + `vracer.reward_offset`)."""
+        return hp.vracer.reward_scale * (reward + hp.vracer.reward_offset)
+
     def _refresh_rewards(self, state: TrainState, hp: HParams) -> TrainState:
         """Every replay reward (all entries, all agents) from the current reward network, then the
         V-tbc targets from them: O(capacity), once per reward update."""
@@ -518,7 +523,7 @@ class Trainer:
         def chunk(start, c, index, fresh, reward):
             take = lambda x: jax.lax.dynamic_slice_in_dim(x, start, c)  # noqa: E731
             rows = self._agent_rewards(self.reward_fn(params, take(mem.obs), take(mem.action)))
-            rows = hp.vracer.reward_scale * rows
+            rows = self._policy_reward_rows(rows, hp)
             return jax.lax.dynamic_update_slice_in_dim(reward, rows, start, 0)
         reward = replay.over_row_chunks(mem.rows, self.config.gcl.refresh_chunk, chunk, mem.reward, min_chunks=1)
         mem = replay.set_rewards(mem, reward)

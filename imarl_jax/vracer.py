@@ -39,6 +39,7 @@ class HParams:
     annealing: jax.Array
     mean_penalty: jax.Array  # lambda of the optional mean-outside-the-box loss (0: off)
     reward_scale: jax.Array  # factor on the rewards replay stores (1: off); applied by train.py
+    reward_offset: jax.Array  # added to those rewards before the factor (0: off); applied by train.py
     value_warmup: jax.Array  # policy updates (from the first) that train the value only (0: off)
 
     @classmethod
@@ -48,7 +49,7 @@ class HParams:
         return cls(gamma=f(c.gamma), learning_rate=f(c.learning_rate), cutoff=f(c.cutoff),
                    target_off_policy=f(c.target_off_policy), beta=f(c.beta), annealing=f(c.annealing),
                    mean_penalty=f(c.mean_penalty), reward_scale=f(c.reward_scale),
-                   value_warmup=f(c.value_warmup))
+                   reward_offset=f(c.reward_offset), value_warmup=f(c.value_warmup))
 
 
 @struct.dataclass

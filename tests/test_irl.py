@@ -386,9 +386,10 @@ def test_reward_warmup_trains_the_reward_before_replay_rewards_are_set(irl_run):
         cfg.from_dict(cfg.apply_overrides({}, [*TINY_IRL, "gcl.warmup_steps=-1"]))
 
 
-def test_reward_scale_multiplies_what_replay_stores_and_leaves_the_returns_unscaled(irl_run):
-    """`vracer.reward_scale` (RESULTS session 27): the policy trains on c x the learned reward, in
-    the inserted step and in every refreshed one; the learned-return metric stays the reward's own."""
+def test_reward_scale_and_offset_set_what_replay_stores_and_leave_the_returns_alone(irl_run):
+    """`vracer.reward_scale` c (RESULTS session 27) and `vracer.reward_offset` b (session 40): the
+    policy trains on c (r + b) with r the learned reward, in the inserted step and in every refreshed
+    one; the learned-return metric stays the reward's own."""
     config, run_dir, _ = irl_run
     _, states, _ = checkpoint.restore(run_dir)
     state = jax.tree_util.tree_map(lambda x: x[0], states)
@@ -405,6 +406,15 @@ def test_reward_scale_multiplies_what_replay_stores_and_leaves_the_returns_unsca
     np.testing.assert_array_equal(tripled.metrics.returns, plain.metrics.returns)
     plain, tripled = (trainer._refresh_rewards(state, h) for h in (hp, scaled_hp))
     np.testing.assert_array_equal(np.asarray(tripled.replay.reward), 3.0 * np.asarray(plain.replay.reward))
+    # with an offset: c (r + b), at insertion and at refresh
+    shifted_hp = hp.replace(vracer=hp.vracer.replace(reward_scale=jnp.float32(3.0), reward_offset=jnp.float32(0.25)))
+    plain, shifted = (trainer.iteration(state, h, step) for h in (hp, shifted_hp))
+    np.testing.assert_allclose(np.asarray(shifted.replay.reward[row]), 3.0 * (np.asarray(plain.replay.reward[row]) + 0.25),
+                               rtol=1e-6)
+    np.testing.assert_array_equal(shifted.metrics.learned_returns, plain.metrics.learned_returns)
+    plain, shifted = (trainer._refresh_rewards(state, h) for h in (hp, shifted_hp))
+    np.testing.assert_allclose(np.asarray(shifted.replay.reward), 3.0 * (np.asarray(plain.replay.reward) + 0.25),
+                               rtol=1e-6)
     with pytest.raises(cfg.ConfigError, match="vracer.reward_scale"):
         cfg.from_dict(cfg.apply_overrides({}, ["vracer.reward_scale=0"]))
 

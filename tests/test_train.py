@@ -39,7 +39,7 @@ def test_refer_schedules_against_numpy():
     hp = vracer.HParams(gamma=jnp.float32(0.99), learning_rate=jnp.float32(1e-3), cutoff=jnp.float32(4.0),
                         target_off_policy=jnp.float32(0.1), beta=jnp.float32(0.3), annealing=jnp.float32(5e-3),
                         mean_penalty=jnp.float32(0.0), reward_scale=jnp.float32(1.0),
-                        value_warmup=jnp.float32(0.0))
+                        reward_offset=jnp.float32(0.0), value_warmup=jnp.float32(0.0))
     lr, c = vracer.schedules(hp, jnp.int32(200))
     assert float(lr) == pytest.approx(1e-3 / (1 + 5e-3 * 200), rel=1e-6)
     assert float(c) == pytest.approx(4.0 / (1 + 5e-3 * 200), rel=1e-6)
