@@ -94,8 +94,8 @@ class VracerConfig:
                                 "reward_scale (not in SPEC; 0 = off): a survival bonus on tasks that terminate. "
                                 "Why: GCL's objective does not see a constant per step when every trajectory has "
                                 "the full length, so on Walker2d the learned reward's survival bonus drifts to "
-                                "~0 with 30% of steps negative, and falling costs the policy nothing "
-                                "(RESULTS session 40)")
+                                "~0 with 30% of steps negative, and falling costs the policy nothing; "
+                                "0.5 delays the fall there, it does not stop it (RESULTS session 40)")
     value_warmup: int = spec(0, low=0,
                              doc="first policy updates that train the value only, the policy held by a full-weight "
                                  "KL to the behaviour (not in SPEC; 0 = off). Why: a cloned policy's first steps "

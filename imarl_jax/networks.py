@@ -50,8 +50,8 @@ class PolicyValue(nn.Module):
     """obs [..., D] -> (value [...], mean [..., A], std [..., A]). With `neighbour_features` F > 0
     the observation first goes through a `NeighbourEncoder` of `encoder_widths`. With `separate_value`
     (not in SPEC 3) V comes from a second encoder and MLP of the same shapes: the value loss then has
-    no gradient on the policy's layers (a value re-fitting to a new reward scale moved the policy's
-    std and mean through the shared layers; RESULTS, session 40)."""
+    no gradient on the policy's layers (measured on Walker2d's IRL, RESULTS session 40: it did not
+    stop the policy's fall, which the learned reward causes)."""
     act_dim: int
     action_low: float   # the box whose centre offsets the mean (for the squashed normal: u's, [-1, 1])
     action_high: float
