@@ -163,6 +163,18 @@ class GclConfig:
     weight_decay: float = spec(0.0, low=0.0,
                                doc="decoupled shrink of the reward weights per update, times the learning "
                                    "rate (AdamW); 0: none, as SPEC 5")
+    absorbing: bool = spec(False, doc="an absorbing state after a termination (DAC, Kostrikov et al. 2019; not in "
+                           "SPEC 5): a terminated trajectory goes on to T there at a learned reward, in the "
+                           "objective's returns and in the policy's value of the terminal step, so that a "
+                           "termination has a learned cost; false: it ends, as SPEC 5")
+    demo_level: float = spec(0.0, low=-0.5, high=0.5,
+                             doc="with demo_level_weight > 0: the mean per-step reward that the anchor holds on the "
+                                 "demonstrations, inside the reward's range (-0.5, 0.5)")
+    demo_level_weight: float = spec(0.0, low=0.0,
+                                    doc="the anchor (not in SPEC 5): the objective pays weight x T x (the "
+                                        "demonstrations' mean per-step reward - demo_level)^2, so that the reward's "
+                                        "level, which L cannot see once every trajectory is full length, stays put "
+                                        "(RESULTS session 41); 0: off, as SPEC 5")
     adam_b1: float = spec(0.9, low=0.0, high=1.0)
     adam_b2: float = spec(0.999, low=0.0, high=1.0)
     adam_eps: float = spec(1e-8, low=0.0, low_open=True)

@@ -65,6 +65,9 @@ def make_rollout(trainer, num_episodes: int, record: bool = False, sample: bool 
                        **_action_diagnostics(trainer, action, std)}
                 if learned is not None:
                     out["learned_reward"] = learned(obs, action)  # raw observations, as it was learned on
+                    absorbing = learned.absorbing_reward(obs[0], action[0])
+                    if absorbing is not None:  # what each step after a termination earns
+                        out["learned_absorbing"] = absorbing
                 if record:
                     out.update(obs=obs, action=action, positions=getattr(state, "positions", obs),
                                headings=getattr(state, "headings", obs))
@@ -140,6 +143,8 @@ def summarise(traj: dict) -> dict:
             out[f"{key}_mean"] = float(per_episode.mean())
     if "learned_reward" in traj:  # [K, T, N]: the per-agent return, averaged over agents
         learned = (np.asarray(traj["learned_reward"]) * alive[..., None]).sum(axis=1).mean(axis=-1)
+        if "learned_absorbing" in traj:  # a terminated episode goes on to T in the absorbing state
+            learned = learned + np.asarray(traj["learned_absorbing"])[:, 0] * (alive.shape[1] - alive.sum(axis=1))
         out["learned_return_mean"] = float(learned.mean())
         out["learned_return_std"] = float(learned.std())
         out["learned_returns"] = learned.tolist()

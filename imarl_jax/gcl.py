@@ -45,6 +45,8 @@ class HParams:
     demo_batch: jax.Array          # int32 M1
     background_batch: jax.Array    # int32 M2
     weight_decay: jax.Array        # decoupled (AdamW) shrink per update, times the learning rate
+    demo_level: jax.Array          # target of the demonstrations' mean per-step reward (the anchor)
+    demo_level_weight: jax.Array   # the anchor's weight; 0: off (SPEC 5)
 
     @classmethod
     def from_config(cls, gcl_config) -> "HParams":
@@ -52,7 +54,9 @@ class HParams:
         i = lambda x: jnp.asarray(x, jnp.int32)  # noqa: E731
         return cls(learning_rate=f(gcl_config.learning_rate), weight_temperature=f(gcl_config.weight_temperature),
                    reward_every=i(gcl_config.reward_every), demo_batch=i(gcl_config.demo_batch),
-                   background_batch=i(gcl_config.background_batch), weight_decay=f(gcl_config.weight_decay))
+                   background_batch=i(gcl_config.background_batch), weight_decay=f(gcl_config.weight_decay),
+                   demo_level=f(gcl_config.demo_level),
+                   demo_level_weight=f(gcl_config.demo_level_weight))
 
 
 @struct.dataclass
@@ -97,6 +101,14 @@ class LearnedReward:
             x = jnp.concatenate([x, action], axis=-1)
         return self.network.apply(self.params, x)
 
+    def absorbing_reward(self, raw_obs: jax.Array, action: jax.Array) -> jax.Array | None:
+        """r of the absorbing state after a termination (`gcl.absorbing`; a scalar), else None.
+        One observation [D] and action [A] only give the input's shape."""
+        if not self.network.absorbing:
+            return None
+        x = jnp.concatenate([raw_obs, action], axis=-1) if self.state_action else raw_obs
+        return self.network.apply(self.params, jnp.zeros(x.shape, jnp.float32), absorbing_state=True)
+
     def returns(self, obs: jax.Array, action: jax.Array, length: jax.Array | None = None) -> jax.Array:
         """R(tau) of every agent-trajectory of episodes [K, T, N, ...] -> [K, N] (all valid steps)."""
         return self.discounted_returns(obs, action, 1.0, length)
@@ -111,7 +123,13 @@ class LearnedReward:
         discounted = rewards * discount[None, :, None]
         if length is None:
             return jnp.sum(discounted, axis=1)
-        return jax.vmap(trajectory_sum)(discounted, length)
+        returns = jax.vmap(trajectory_sum)(discounted, length)
+        absorbing = self.absorbing_reward(obs[0, 0, 0], action[0, 0, 0])
+        if absorbing is None:
+            return returns
+        # A terminated episode goes on to T in the absorbing state, as in the objective.
+        after = jnp.arange(rewards.shape[1])[None, :] >= length[:, None]                # [K, T]
+        return returns + absorbing * jnp.sum(jnp.where(after, discount[None], 0.0), axis=1)[:, None]
 
 
 @struct.dataclass
@@ -461,10 +479,38 @@ def _draws(key: jax.Array, count: int, high) -> jax.Array:
     return jax.vmap(lambda i: jax.random.randint(jax.random.fold_in(key, i), (), 0, high))(jnp.arange(count))
 
 
-def trajectory_returns(reward_fn: Callable, params, batch: Batch) -> jax.Array:
-    """R(tau) = sum over every valid step of r(s_t, a_t) -> [M]."""
-    rewards = reward_fn(params, batch.obs, batch.action)                # [M, T]
-    return jnp.sum(jnp.where(batch.mask, rewards, 0.0), axis=1)
+def trajectory_returns(reward_fn: Callable, params, batch: Batch, absorbing_fn: Callable | None = None
+                       ) -> jax.Array:
+    """R(tau) = sum over every valid step of r(s_t, a_t) -> [M]; with `absorbing_fn` (params ->
+    the absorbing state's reward, `gcl.absorbing`) plus that reward for each of the T - length
+    steps after a termination."""
+    return _returns_and_rewards(reward_fn, params, batch, absorbing_fn)[0]
+
+
+def _returns_and_rewards(reward_fn: Callable, params, batch: Batch, absorbing_fn: Callable | None = None
+                         ) -> tuple[jax.Array, jax.Array]:
+    rewards = jnp.where(batch.mask, reward_fn(params, batch.obs, batch.action), 0.0)   # [M, T]
+    returns = jnp.sum(rewards, axis=1)
+    if absorbing_fn is not None:
+        # Every episode that ends before T ended by a termination (truncation comes at T only).
+        returns = returns + absorbing_fn(params) * jnp.sum(~batch.mask, axis=1)
+    return returns, rewards
+
+
+def demo_level(rewards: jax.Array, mask: jax.Array, demo_batch: int, valid: jax.Array | None = None) -> jax.Array:
+    """Mean per-step reward over the valid steps of the minibatch's demonstrations (rewards and
+    mask [M, T], the first `demo_batch` rows demonstrations)."""
+    steps = mask[:demo_batch] if valid is None else mask[:demo_batch] & valid[:demo_batch, None]
+    return jnp.sum(jnp.where(steps, rewards[:demo_batch], 0.0)) / jnp.maximum(jnp.sum(steps), 1)
+
+
+def level_penalty(level: jax.Array, target, weight, steps: int) -> jax.Array:
+    """The anchor (not in SPEC 5): weight x T x (level - target)^2. L cannot see a constant added
+    to r at every step once every trajectory has all T steps (it cancels between the
+    demonstrations' mean and log Z), so nothing holds the level of the reward where the
+    demonstrations go; on Walker2d it drifted from 0.2 to 0.017 per step and staying up stopped
+    paying (RESULTS, session 40). The factor T puts its gradient on L's scale (R sums T steps)."""
+    return weight * steps * (level - target) ** 2
 
 
 def objective(returns: jax.Array, log_w: jax.Array, demo_batch: int, valid: jax.Array | None = None
@@ -486,27 +532,29 @@ def _masked_mean(x, valid):
 
 def update(state: GCLState, key: jax.Array, hp: HParams, reward_fn: Callable, optimizer: optax.GradientTransformation,
            demos: DemoData, rescale: Callable, demo_batch: int, background_batch: int, pooling: str,
-           negative_batch: int = 0):
+           negative_batch: int = 0, absorbing_fn: Callable | None = None):
     """One Adam ascent step on L; returns (state, stats). `negative_batch` M3 needs negatives in
-    `demos` and the negatives' controller in `state`."""
+    `demos` and the negatives' controller in `state`; `absorbing_fn` see `trajectory_returns`."""
     batch = sample_batch(key, demos, state.background, demo_batch, background_batch, rescale,
                          hp.demo_batch, hp.background_batch, negative_batch)
     log_w = log_weights(state.log_q, batch, state.background.filled, hp.demo_batch, hp.background_batch, pooling,
                         hp.weight_temperature, negative_batch)
 
     def loss_fn(params):
-        returns = trajectory_returns(reward_fn, params, batch)
+        returns, rewards = _returns_and_rewards(reward_fn, params, batch, absorbing_fn)
         value, log_z = objective(returns, log_w, demo_batch, batch.valid)
-        return -value, (returns, log_z)
+        level = demo_level(rewards, batch.mask, demo_batch, batch.valid)
+        penalty = level_penalty(level, hp.demo_level, hp.demo_level_weight, batch.mask.shape[1])
+        return penalty - value, (returns, log_z, value, level)
 
-    (loss, (returns, log_z)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+    (_, (returns, log_z, value, level)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
     direction, opt_state = optimizer.update(grads, state.opt_state, state.params)
     # Decoupled weight decay: off by default (SPEC 5 has none), an option against the learned
     # reward's oscillation seen in the MuJoCo runs; with 0 the step is exactly Adam's.
     params = jax.tree_util.tree_map(lambda p, d: p - hp.learning_rate * (d + hp.weight_decay * p),
                                     state.params, direction)
     masked = jnp.where(batch.valid, log_w, -jnp.inf)
-    stats = {"objective": -loss, "log_z": log_z, "ess": effective_sample_size(masked),
+    stats = {"objective": value, "log_z": log_z, "demo_level": level, "ess": effective_sample_size(masked),
              "ess_z": effective_sample_size(masked + returns),
              "background_share": background_share(masked, returns,
                                                   jnp.arange(returns.shape[0]) >= demo_batch + negative_batch),

@@ -90,18 +90,26 @@ class PolicyValue(nn.Module):
 class Reward(nn.Module):
     """features [..., D] -> reward in (-0.5, 0.5): sigmoid(x) - 0.5, ~0 at initialisation.
     With `neighbour_features` F > 0 the first `encoded_dim` features (the swarm observation) go
-    through a `NeighbourEncoder`; the rest (the action of a state-action reward) join after it."""
+    through a `NeighbourEncoder`; the rest (the action of a state-action reward) join after it.
+    With `absorbing` (DAC, Kostrikov et al. 2019) the MLP reads one more feature, 1 only in the
+    absorbing state that follows a termination (`absorbing_state=True`: the features are zeros)."""
     widths: Sequence[int] = (64, 64)
     output_scale: float = 1e-3
     neighbour_features: int = 0
     encoded_dim: int = 0
     encoder_widths: Sequence[int] = (64, 64)
+    absorbing: bool = False
 
     @nn.compact
-    def __call__(self, x):
+    def __call__(self, x, absorbing_state: bool = False):
+        if absorbing_state:
+            x = jnp.zeros_like(x)
         if self.neighbour_features:
             encoded = NeighbourEncoder(self.neighbour_features, self.encoder_widths)(x[..., :self.encoded_dim])
             x = jnp.concatenate([encoded, x[..., self.encoded_dim:]], axis=-1)
+        if self.absorbing:
+            flag = jnp.full(x.shape[:-1] + (1,), 1.0 if absorbing_state else 0.0, x.dtype)
+            x = jnp.concatenate([x, flag], axis=-1)
         h = MLP(self.widths)(x)
         out = nn.Dense(1, kernel_init=_scaled_init(self.output_scale))(h)[..., 0]
         return jax.nn.sigmoid(out) - 0.5

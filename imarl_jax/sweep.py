@@ -31,7 +31,7 @@ TRACED = {
     "vracer.gamma", "vracer.learning_rate", "vracer.cutoff", "vracer.target_off_policy", "vracer.beta",
     "vracer.annealing", "vracer.mean_penalty", "vracer.reward_scale", "vracer.reward_offset", "vracer.value_warmup",
     "gcl.learning_rate", "gcl.weight_temperature", "gcl.reward_every", "gcl.demo_batch", "gcl.background_batch",
-    "gcl.weight_decay",
+    "gcl.weight_decay", "gcl.demo_level", "gcl.demo_level_weight",
 }
 # Traced keys whose static config value must cover every point of a group.
 _STATIC_COVER = {"gcl.reward_every": lambda values: math.gcd(*map(int, values)),

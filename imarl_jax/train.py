@@ -82,7 +82,8 @@ EPISODE_LOG = 256  # finished episodes recorded one by one per log interval (the
 
 SATURATION_ROWS = 1024  # newest replay rows whose behaviour policy the log's mean_at_bound describes
 
-REWARD_STATS = ("demo_return", "background_return", "log_z", "ess", "ess_z", "background_share", "objective")
+REWARD_STATS = ("demo_return", "background_return", "log_z", "ess", "ess_z", "background_share", "objective",
+                "demo_level")
 
 
 @struct.dataclass
@@ -235,6 +236,20 @@ class Trainer:
         x = jnp.concatenate([obs, action], axis=-1) if self.config.gcl.reward_input == "state_action" else obs
         return self.reward_network.apply(params, x)
 
+    def absorbing_fn(self, params) -> jax.Array:
+        """The learned reward of the absorbing state after a termination (`gcl.absorbing`)."""
+        return self.reward_network.apply(params, jnp.zeros((self._reward_input_dim(),), jnp.float32),
+                                         absorbing_state=True)
+
+    def _absorbing_reward(self, state: TrainState) -> jax.Array | None:
+        """The absorbing state's reward of the reward that replay stores (None: no absorbing state)."""
+        if state.gcl is not None:
+            return self.absorbing_fn(state.gcl.params) if self.config.gcl.absorbing else None
+        if self.frozen_reward is not None:
+            return self.frozen_reward.absorbing_reward(jnp.zeros((self.env.obs_dim,), jnp.float32),
+                                                       jnp.zeros((self.env.act_dim,), jnp.float32))
+        return None
+
     def _agent_rewards(self, learned: jax.Array) -> jax.Array:
         """Learned rewards [..., N] -> what replay gives each agent: its own (SPEC 5) or, with
         `gcl.policy_reward: mean`, the agents' mean at that step. Why the option: the forward RL
@@ -337,7 +352,8 @@ class Trainer:
         else:
             final_value, env_state, obs = episode_ends(env_state)
         policy_reward = self._replay_reward(state, scaled, action, reward)
-        mem = replay.insert(state.replay, scaled, action, mean, std, self._policy_reward_rows(policy_reward, hp), value,
+        rows = self._policy_reward_rows(policy_reward, hp, terminated, self._absorbing_reward(state))
+        mem = replay.insert(state.replay, scaled, action, mean, std, rows, value,
                             terminated, truncated, next_scaled, final_value, row=step % state.replay.rows)  # == cursor
         tracker, metrics = self._track(state.episodes, state.metrics, reward, info, done, state.env_steps + e,
                                        learned_reward=policy_reward)
@@ -505,17 +521,27 @@ class Trainer:
         """One Adam step of the reward on a fresh minibatch: (GCL state, stats)."""
         cfg = self.config.gcl
         return gcl.update(g, key, hp.gcl, self.reward_fn, self.reward_optimizer, demos, rescale,
-                          cfg.demo_batch, cfg.background_batch, cfg.pooling, self.negative_batch)
+                          cfg.demo_batch, cfg.background_batch, cfg.pooling, self.negative_batch,
+                          self.absorbing_fn if cfg.absorbing else None)
 
     @staticmethod
-    def _policy_reward_rows(reward, hp: HParams):
-        """What replay stores for the policy: `vracer.reward_scale` x (reward + `vracer.reward_offset`)."""
-        return hp.vracer.reward_scale * (reward + hp.vracer.reward_offset)
+    def _policy_reward_rows(reward, hp: HParams, terminated=None, absorbing=None):
+        """What replay stores for the policy: `vracer.reward_scale` c x (reward + `vracer.reward_offset`
+        b). With an absorbing state (reward `absorbing`, `gcl.absorbing`) a terminal step (`terminated`,
+        reward's shape less the agent axis) also gets the discounted value of staying there for
+        ever, gamma c (r_abs + b) / (1 - gamma): its V-tbc target bootstraps 0 after it."""
+        rows = hp.vracer.reward_scale * (reward + hp.vracer.reward_offset)
+        if absorbing is None:
+            return rows
+        gamma = hp.vracer.gamma
+        stay = gamma * hp.vracer.reward_scale * (absorbing + hp.vracer.reward_offset) / (1.0 - gamma)
+        return rows + jnp.where(terminated[..., None], stay, 0.0)
 
     def _refresh_rewards(self, state: TrainState, hp: HParams) -> TrainState:
         """Every replay reward (all entries, all agents) from the current reward network, then the
         V-tbc targets from them: O(capacity), once per reward update."""
         params, mem = state.gcl.params, state.replay
+        absorbing = self._absorbing_reward(state)
 
         # Chunks read by dynamic slices and written in place: `lax.map(batch_size=...)` reshaped
         # the whole observation field into chunks, a copy of it (CPU HLO: 0.9 GB per update).
@@ -523,7 +549,7 @@ class Trainer:
         def chunk(start, c, index, fresh, reward):
             take = lambda x: jax.lax.dynamic_slice_in_dim(x, start, c)  # noqa: E731
             rows = self._agent_rewards(self.reward_fn(params, take(mem.obs), take(mem.action)))
-            rows = self._policy_reward_rows(rows, hp)
+            rows = self._policy_reward_rows(rows, hp, take(mem.terminated), absorbing)
             return jax.lax.dynamic_update_slice_in_dim(reward, rows, start, 0)
         reward = replay.over_row_chunks(mem.rows, self.config.gcl.refresh_chunk, chunk, mem.reward, min_chunks=1)
         mem = replay.set_rewards(mem, reward)
@@ -691,7 +717,7 @@ def make_reward_network(config: Config) -> networks.Reward:
     return networks.Reward(widths=(n.reward_width,) * n.reward_depth, output_scale=n.output_scale,
                            neighbour_features=env.neighbour_features if env else 0,
                            encoded_dim=env.obs_dim if env else 0,
-                           encoder_widths=(n.encoder_width,) * n.encoder_depth)
+                           encoder_widths=(n.encoder_width,) * n.encoder_depth, absorbing=config.gcl.absorbing)
 
 
 def load_demo_data(config: Config, env) -> gcl.DemoData:

@@ -36,7 +36,7 @@ from flax import serialization, traverse_util
 
 from envs.schema import ConfigError
 from imarl_jax import checkpoint
-from imarl_jax.config import Config
+from imarl_jax.config import Config, load_config
 
 
 def resolve(config: Config, grid: list[dict] | None = None) -> Config:
@@ -103,11 +103,22 @@ def _rows(tree, rows: list[int]):
     return jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)[rows]), tree)
 
 
-def _restore(target, source, what: str, run: str):
-    """`source` (a nested dict of seed-batched arrays) into the structure of `target`, shapes checked."""
+def _restore(target, source, what: str, run: str, absorbing_input: bool = False):
+    """`source` (a nested dict of seed-batched arrays) into the structure of `target`, shapes checked.
+    `absorbing_input`: a reward without `gcl.absorbing` goes into one with it, its first kernel
+    given a zero row for the absorbing flag (the same reward on every state; Adam's moments 0 there)."""
     flat_t = traverse_util.flatten_dict(serialization.to_state_dict(target), sep="/")
     flat_s = traverse_util.flatten_dict(source, sep="/")
     shapes = lambda f: {k: tuple(np.shape(v)) for k, v in f.items()}  # noqa: E731
+    if absorbing_input:
+        def extend(key, value):
+            if key not in flat_t:
+                return value
+            want, have = tuple(np.shape(flat_t[key])), tuple(np.shape(value))
+            if len(want) == len(have) >= 2 and want[-2] == have[-2] + 1 and want[:-2] + want[-1:] == have[:-2] + have[-1:]:
+                return np.pad(np.asarray(value), [(0, 0)] * (len(have) - 2) + [(0, 1), (0, 0)])
+            return value
+        flat_s = {k: extend(k, v) for k, v in flat_s.items()}
     if shapes(flat_t) != shapes(flat_s):
         raise ConfigError(f"warm_start.from: the {what} of {run} do not fit this config (networks.* and the "
                           "environment must match the source run's)")
@@ -151,10 +162,17 @@ def apply(trainer, states, seeds: list[int], echo=print, points: int = 1):
         if "reward_params" not in export:
             raise ConfigError(f"warm_start.from: {w.from_run} learned no reward (gcl.enabled: false there); "
                               "warm-start an IRL run from an IRL run")
-        g = states.gcl.replace(params=_restore(states.gcl.params, pick("reward_params"), "reward parameters", run),
+        source_config = load_config(os.path.join(w.from_run, "config.yaml"))
+        extend = trainer.config.gcl.absorbing and not source_config.gcl.absorbing
+        if extend:
+            echo(f"warm_start: {run} has no absorbing state (gcl.absorbing); its reward is extended with a zero "
+                 "weight on the absorbing flag")
+        g = states.gcl.replace(params=_restore(states.gcl.params, pick("reward_params"), "reward parameters", run,
+                                               extend),
                                num_updates=pick("reward_updates").astype(jnp.int32))
         if "reward_opt" in export:
-            g = g.replace(opt_state=_restore(states.gcl.opt_state, pick("reward_opt"), "reward optimiser state", run))
+            g = g.replace(opt_state=_restore(states.gcl.opt_state, pick("reward_opt"), "reward optimiser state", run,
+                                             extend))
         else:
             fresh.append("reward")
         states = states.replace(gcl=g)

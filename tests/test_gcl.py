@@ -379,7 +379,8 @@ def test_weight_decay_shrinks_the_reward_weights_decoupled_from_adam():
     def step(weight_decay):
         hp = gcl.HParams(learning_rate=jnp.float32(0.01), weight_temperature=jnp.float32(1.0),
                          reward_every=jnp.int32(10), demo_batch=jnp.int32(2), background_batch=jnp.int32(2),
-                         weight_decay=jnp.float32(weight_decay))
+                         weight_decay=jnp.float32(weight_decay), demo_level=jnp.float32(0.0),
+                         demo_level_weight=jnp.float32(0.0))
         new, _ = gcl.update(state, jax.random.PRNGKey(13), hp, reward_fn, optimizer, demos, lambda x: x, 2, 2, "full")
         return new.params
 
@@ -390,6 +391,52 @@ def test_weight_decay_shrinks_the_reward_weights_decoupled_from_adam():
 
 
 # ----------------------------------------------------------------------------- negatives
+
+
+def test_the_demo_level_anchor_holds_a_level_that_the_objective_cannot_see():
+    """With every trajectory full length, L is blind to a constant added to r at every step (its
+    gradient on the output bias is 0), so the level of the reward can drift (RESULTS, session 40);
+    `gcl.demo_level_weight` adds weight x T x (the demonstrations' mean per-step reward - target)^2,
+    checked against a float64 NumPy evaluation, and its updates take the level to the target."""
+    net = _network()
+    key = jax.random.PRNGKey(21)
+    demos = _demos(key)
+    state, _, _ = _fill(_empty_state(net, net.init(key, jnp.zeros((D,))), demos, slots=3), net, demos,
+                        inserts=3, key=jax.random.PRNGKey(22))
+    reward = networks.Reward(widths=(8,), output_scale=1.0)
+    params = reward.init(jax.random.PRNGKey(23), jnp.zeros((D,)))
+    reward_fn = lambda p, o, a: reward.apply(p, o)  # noqa: E731
+    batch = gcl.sample_batch(jax.random.PRNGKey(24), demos, state.background, 3, 2, lambda x: x)
+    log_w = gcl.log_weights(state.log_q, batch, state.background.filled, 3, 2, "full")
+
+    def shifted(c, which):
+        def fn(p):
+            returns = gcl.trajectory_returns(lambda q, o, a: reward_fn(q, o, a) + c, p, batch)
+            rewards = jnp.where(batch.mask, reward_fn(p, batch.obs, batch.action) + c, 0.0)
+            objective = gcl.objective(returns, log_w, 3, batch.valid)[0]
+            level = gcl.demo_level(rewards, batch.mask, 3, batch.valid)
+            return objective if which == "objective" else gcl.level_penalty(level, 0.3, 2.0, T)
+        return fn(params)
+    assert abs(float(jax.grad(shifted)(0.0, "objective"))) < 1e-4
+    level_np = float(np.mean(np.asarray(reward_fn(params, batch.obs[:3], batch.action[:3]), np.float64)))
+    np.testing.assert_allclose(float(shifted(0.0, "penalty")), 2.0 * T * (level_np - 0.3) ** 2, rtol=1e-5)
+    np.testing.assert_allclose(float(jax.grad(shifted)(0.0, "penalty")), 2.0 * 2.0 * T * (level_np - 0.3), rtol=1e-4)
+
+    optimizer = optax.scale_by_adam()
+    step = jax.jit(lambda g, k, hp: gcl.update(g, k, hp, reward_fn, optimizer, demos, lambda x: x, 3, 2, "full"))
+
+    def run(weight, steps=60):
+        g = state.replace(params=params, opt_state=optimizer.init(params))
+        hp = gcl.HParams.from_config(type("G", (), dict(learning_rate=0.02, weight_temperature=1.0, reward_every=1,
+                                                        demo_batch=3, background_batch=2, weight_decay=0.0,
+                                                        demo_level=0.3, demo_level_weight=weight)))
+        for i in range(steps):
+            g, out = step(g, jax.random.PRNGKey(100 + i), hp)
+        return float(jnp.mean(reward_fn(g.params, demos.obs, demos.action))), out
+    anchored, out = run(5.0)
+    free, _ = run(0.0)
+    assert abs(anchored - 0.3) < 0.03 < abs(free - 0.3)
+    assert abs(float(out["demo_level"]) - anchored) < 0.05   # the logged level: this minibatch's
 
 
 def _with_negatives(key, slots, inserts):
@@ -480,7 +527,8 @@ def test_a_reward_update_with_negatives_reports_their_return_apart():
     state = state.replace(params=params, opt_state=optimizer.init(params))
     reward_fn = lambda p, o, a: reward_net.apply(p, o)  # noqa: E731
     hp = gcl.HParams.from_config(type("G", (), dict(learning_rate=1e-3, weight_temperature=1.0, reward_every=1,
-                                                    demo_batch=3, background_batch=2, weight_decay=0.0)))
+                                                    demo_batch=3, background_batch=2, weight_decay=0.0,
+                                                    demo_level=0.0, demo_level_weight=0.0)))
     key = jax.random.PRNGKey(8)
     new, out = gcl.update(state, key, hp, reward_fn, optimizer, demos, lambda x: x, 3, 2, "full", negative_batch=2)
     batch = gcl.sample_batch(key, demos, state.background, 3, 2, lambda x: x, negative_batch=2)

@@ -686,3 +686,77 @@ def test_warm_start_goes_on_from_a_light_export_and_refills_replay_first(irl_run
         cfg.from_dict(cfg.apply_overrides({}, ["warm_start.point=1"]))
     latest = warm_start.resolve(cfg.from_dict(cfg.apply_overrides({}, [*overrides[:-2], "train.total_steps=400"])))
     assert latest.warm_start.step == 240
+
+
+def test_absorbing_state_prices_a_termination_in_the_objective_and_in_the_policy_value(irl_run, tmp_path):
+    """gcl.absorbing (DAC): a trajectory that terminates at step L < T earns the absorbing state's
+    learned reward for its T - L remaining steps, in GCL's returns, in `LearnedReward`'s (discounted)
+    returns and in evaluate's learned return; replay gives a terminal step gamma c (r_abs + b) / (1 -
+    gamma) on top of c (r + b), at insertion and at refresh; a reward without the absorbing input
+    warm-starts into one with it unchanged on every state."""
+    from imarl_jax import warm_start
+    _, run_dir, _ = irl_run
+    overrides = [*TINY_IRL, f"gcl.demos={irl_run[0].gcl.demos}", "gcl.absorbing=true", f"warm_start.from={run_dir}",
+                 "warm_start.step=240", "train.total_steps=320", "train.seed=1"]
+    config = warm_start.resolve(cfg.from_dict(cfg.apply_overrides({}, overrides)))
+    trainer = train.make_train(config)
+    said = []
+    state = jax.tree_util.tree_map(lambda x: x[0], warm_start.apply(trainer, train.init_states(trainer, [1]), [1],
+                                                                     echo=said.append))
+    assert "extended with a zero weight on the absorbing flag" in said[0]
+    plain = train.make_train(irl_run[0])
+    source = jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)[1]), checkpoint.load_export(run_dir)["reward_params"])
+    obs = jax.random.normal(jax.random.PRNGKey(0), (5, trainer.env.obs_dim))
+    np.testing.assert_allclose(trainer.reward_fn(state.gcl.params, obs, None), plain.reward_fn(source, obs, None),
+                               rtol=1e-6, atol=1e-7)
+    # Give the absorbing flag a weight, so that r_abs differs from every state's reward.
+    params = jax.tree_util.tree_map(lambda x: x, state.gcl.params)
+    kernel = params["params"]["MLP_0"]["Dense_0"]["kernel"]
+    params["params"]["MLP_0"]["Dense_0"]["kernel"] = kernel.at[-1].set(3.0)
+    state = state.replace(gcl=state.gcl.replace(params=params))
+    r_abs = float(trainer.absorbing_fn(params))
+    assert abs(r_abs - float(trainer.reward_fn(params, jnp.zeros((1, trainer.env.obs_dim)), None)[0])) > 1e-3
+
+    # GCL's returns: sum over the L valid steps + (T - L) r_abs, against a float64 NumPy sum
+    t = trainer.env.episode_length
+    lengths = jnp.asarray([t, 3, 7])
+    batch_obs = jax.random.normal(jax.random.PRNGKey(1), (3, t, trainer.env.obs_dim))
+    mask = jnp.arange(t)[None, :] < lengths[:, None]
+    batch = gcl.Batch(obs=batch_obs, action=jnp.zeros((3, t, trainer.env.act_dim)), mask=mask,
+                      columns=jnp.zeros(3, jnp.int32), slots=jnp.zeros(0, jnp.int32))
+    got = gcl.trajectory_returns(trainer.reward_fn, params, batch, trainer.absorbing_fn)
+    per_step = np.asarray(trainer.reward_fn(params, batch_obs, None), np.float64)
+    want = [per_step[i, :int(n)].sum() + (t - int(n)) * r_abs for i, n in enumerate(lengths)]
+    np.testing.assert_allclose(got, want, rtol=1e-5)
+    # LearnedReward of raw observations: the same padding, discounted too
+    learned = gcl.LearnedReward(params=params, mean=state.scaler.mean, std=state.scaler.std,
+                                network=trainer.reward_network, state_action=False)
+    raw = batch_obs[:, :, None] * state.scaler.std + state.scaler.mean           # [K, T, N = 1, D]
+    discounted = learned.discounted_returns(raw, jnp.zeros(raw.shape[:-1] + (trainer.env.act_dim,)), 0.9, lengths)
+    want = [sum(0.9 ** k * (per_step[i, k] if k < int(n) else r_abs) for k in range(t)) for i, n in enumerate(lengths)]
+    np.testing.assert_allclose(discounted[:, 0], want, rtol=1e-4)
+    # evaluate: a rollout's learned return counts the absorbing steps after the first done
+    done = np.zeros((2, t), bool)
+    done[0, 3] = True
+    summary = evaluate.summarise({"reward": np.zeros((2, t, 1)), "done": done, "learned_reward": np.ones((2, t, 1)),
+                                  "learned_absorbing": np.full((2, t), -0.25)})
+    assert summary["learned_returns"] == [4 - 0.25 * (t - 4), float(t)]
+
+    # replay: terminal steps get the value of staying in the absorbing state, at refresh ...
+    hp = trainer.hparams()
+    hp = hp.replace(vracer=hp.vracer.replace(reward_scale=jnp.float32(2.0), reward_offset=jnp.float32(0.1)))
+    terminated = jnp.zeros(state.replay.terminated.shape, bool).at[3, 1].set(True)
+    state = state.replace(replay=state.replay.replace(terminated=terminated))
+    refreshed = trainer._refresh_rewards(state, hp)
+    own = np.asarray(trainer.reward_fn(params, state.replay.obs, state.replay.action), np.float64)
+    gamma = float(hp.vracer.gamma)
+    want = 2.0 * (own + 0.1)
+    want[3, 1] += gamma * 2.0 * (r_abs + 0.1) / (1 - gamma)
+    np.testing.assert_allclose(refreshed.replay.reward, want, rtol=1e-5, atol=1e-5)
+    # ... and at insertion
+    rows = trainer._policy_reward_rows(jnp.ones((2, 4)), hp, jnp.asarray([False, True]), jnp.float32(r_abs))
+    np.testing.assert_allclose(rows, [[2.2] * 4, [2.2 + gamma * 2.0 * (r_abs + 0.1) / (1 - gamma)] * 4], rtol=1e-5)
+    # and the run trains end to end with it
+    runner.run(config, str(tmp_path / "absorbing"), num_seeds=1, progress=False, echo=lambda *a: None)
+    rows = [json.loads(line) for line in open(tmp_path / "absorbing" / "metrics.jsonl")]
+    assert rows[-1]["env_steps"] == 320 and np.isfinite(rows[-1]["demo_return"])

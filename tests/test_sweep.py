@@ -135,7 +135,8 @@ def test_traced_minibatch_sizes_equal_the_static_ones():
                              num_updates=jax.numpy.int32(0))
         hp = gcl.HParams(learning_rate=jax.numpy.float32(0.1), weight_temperature=jax.numpy.float32(1.0),
                          reward_every=jax.numpy.int32(1), demo_batch=jax.numpy.int32(m1),
-                         background_batch=jax.numpy.int32(m2), weight_decay=jax.numpy.float32(0.0))
+                         background_batch=jax.numpy.int32(m2), weight_decay=jax.numpy.float32(0.0),
+                         demo_level=jax.numpy.float32(0.0), demo_level_weight=jax.numpy.float32(0.0))
         new, stats = gcl.update(state, jax.random.PRNGKey(3), hp, reward_fn, opt, demos, lambda x: x, static_m1,
                                 m2_static, "full")
         return new, stats
