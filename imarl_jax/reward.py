@@ -11,7 +11,8 @@ The CLI reads any files in the demonstration format (`obs`, `actions`, optional 
 prints one JSON line per file with the per-agent returns under the learned reward, so one call
 ranks several behaviours (demonstrations, a policy's recorded episodes, other models) under one
 reward, with the mean reward per valid step beside them (returns of episodes of different lengths
-mix how long and how well); `--gamma` adds the discounted return from t = 0, which is what a
+mix how long and how well; a reward with `gcl.absorbing` adds its absorbing state's reward,
+which the returns count for every step after a termination); `--gamma` adds the discounted return from t = 0, which is what a
 policy trained with that discount compares (a behaviour can win the undiscounted return and lose
 the discounted one); `--out` (one file only) also saves the per-step rewards [K, T, N]. It works on
 the light export, so a run trained on a GPU can be evaluated on a CPU.
@@ -85,8 +86,14 @@ def main(argv: Sequence[str] | None = None) -> None:
         per_step = [np.asarray(model(data.obs, data.actions)) for model in models]
         per_agent = [np.asarray(model.returns(data.obs, data.actions, data.lengths)) for model in models]
         lengths = np.asarray(data.lengths)   # the loader fills in T for complete episodes
-        extra = {"reward_per_step": [float(r.sum() / (lengths.sum() * r.shape[1])) for r in per_agent],
+        valid = np.arange(data.obs.shape[1])[None, :, None] < lengths[:, None, None]   # [K, T, 1]
+        # Per valid step: with `gcl.absorbing` the returns also hold the absorbing state's steps.
+        extra = {"reward_per_step": [float(np.where(valid, r, 0.0).sum() / (lengths.sum() * r.shape[-1]))
+                                     for r in per_step],
                  "mean_length": float(lengths.mean())}
+        absorbing = [model.absorbing_reward(data.obs[0, 0, 0], data.actions[0, 0, 0]) for model in models]
+        if absorbing[0] is not None:
+            extra["absorbing_reward"] = [float(r) for r in absorbing]
         if args.gamma is not None:
             extra["gamma"] = args.gamma
             extra["discounted_return_per_agent"] = [

@@ -688,7 +688,7 @@ def test_warm_start_goes_on_from_a_light_export_and_refills_replay_first(irl_run
     assert latest.warm_start.step == 240
 
 
-def test_absorbing_state_prices_a_termination_in_the_objective_and_in_the_policy_value(irl_run, tmp_path):
+def test_absorbing_state_prices_a_termination_in_the_objective_and_in_the_policy_value(irl_run, tmp_path, capsys):
     """gcl.absorbing (DAC): a trajectory that terminates at step L < T earns the absorbing state's
     learned reward for its T - L remaining steps, in GCL's returns, in `LearnedReward`'s (discounted)
     returns and in evaluate's learned return; replay gives a terminal step gamma c (r_abs + b) / (1 -
@@ -760,3 +760,16 @@ def test_absorbing_state_prices_a_termination_in_the_objective_and_in_the_policy
     runner.run(config, str(tmp_path / "absorbing"), num_seeds=1, progress=False, echo=lambda *a: None)
     rows = [json.loads(line) for line in open(tmp_path / "absorbing" / "metrics.jsonl")]
     assert rows[-1]["env_steps"] == 320 and np.isfinite(rows[-1]["demo_return"])
+    # `imarl_jax.reward` prints r_abs, and its reward per step counts the valid steps only
+    data = np.load(config.gcl.demos)
+    cut = str(tmp_path / "cut.npz")
+    lengths = np.arange(data["obs"].shape[0]) % t + 1
+    np.savez(cut, **{k: data[k] for k in data.files if k != "lengths"}, lengths=lengths)
+    reward_lib.main(["--run", str(tmp_path / "absorbing"), "--demos", cut])
+    line = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    model = reward_lib.load(str(tmp_path / "absorbing"))
+    assert line["absorbing_reward"] == [pytest.approx(float(model.absorbing_reward(data["obs"][0, 0, 0],
+                                                                                    data["actions"][0, 0, 0])))]
+    per_step = np.asarray(model(data["obs"], data["actions"]), np.float64)
+    valid = np.broadcast_to(np.arange(per_step.shape[1])[None, :, None] < lengths[:, None, None], per_step.shape)
+    np.testing.assert_allclose(line["reward_per_step"][0], per_step[valid].mean(), rtol=1e-5)
