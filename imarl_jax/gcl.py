@@ -563,6 +563,8 @@ def update(state: GCLState, key: jax.Array, hp: HParams, reward_fn: Callable, op
                                                batch.valid[demo_batch + negative_batch:])}
     if negative_batch:
         stats["negative_return"] = jnp.mean(returns[demo_batch:demo_batch + negative_batch])
+    if absorbing_fn is not None:
+        stats["absorbing_reward"] = absorbing_fn(state.params)  # r_abs, beside demo_level: a fall's price
     return state.replace(params=params, opt_state=opt_state, num_updates=state.num_updates + 1), stats
 
 

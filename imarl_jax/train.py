@@ -142,7 +142,8 @@ class Trainer:
 
     @property
     def reward_stats(self) -> tuple[str, ...]:
-        return REWARD_STATS + (("negative_return",) if self.negative_batch else ())
+        return (REWARD_STATS + (("negative_return",) if self.negative_batch else ())
+                + (("absorbing_reward",) if self.config.gcl.absorbing else ()))
 
     @property
     def background_slots(self) -> int:

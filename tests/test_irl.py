@@ -760,6 +760,9 @@ def test_absorbing_state_prices_a_termination_in_the_objective_and_in_the_policy
     runner.run(config, str(tmp_path / "absorbing"), num_seeds=1, progress=False, echo=lambda *a: None)
     rows = [json.loads(line) for line in open(tmp_path / "absorbing" / "metrics.jsonl")]
     assert rows[-1]["env_steps"] == 320 and np.isfinite(rows[-1]["demo_return"])
+    assert np.isfinite(rows[-1]["absorbing_reward"])  # r_abs is logged beside demo_level, only with the flag
+    plain = [json.loads(line) for line in open(os.path.join(run_dir, "metrics.jsonl"))]
+    assert any("demo_level" in row for row in plain) and not any("absorbing_reward" in row for row in plain)
     # `imarl_jax.reward` prints r_abs, and its reward per step counts the valid steps only
     data = np.load(config.gcl.demos)
     cut = str(tmp_path / "cut.npz")
