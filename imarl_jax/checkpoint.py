@@ -164,11 +164,23 @@ def _export_dir(run_dir: str) -> str:
 
 
 def export_steps(run_dir: str) -> list[int]:
-    """Steps of the per-checkpoint light exports (`run_dir/exports/<step>.npz`)."""
+    """Steps of the light exports: the per-checkpoint ones (`run_dir/exports/<step>.npz`) and the
+    latest (`export.npz`), which a copy of a run may hold alone (exports/ left behind)."""
     path = _export_dir(run_dir)
-    if not os.path.isdir(path):
-        return []
-    return sorted(int(name[:-4]) for name in os.listdir(path) if name.endswith(".npz") and name[:-4].isdigit())
+    found = set()
+    if os.path.isdir(path):
+        found = {int(name[:-4]) for name in os.listdir(path) if name.endswith(".npz") and name[:-4].isdigit()}
+    latest = _latest_export_step(run_dir)
+    return sorted(found if latest is None else found | {latest})
+
+
+def _latest_export_step(run_dir: str) -> int | None:
+    """Step of `run_dir/export.npz` (its meta only is read), or None without one."""
+    path = os.path.join(run_dir, EXPORT)
+    if not os.path.exists(path):
+        return None
+    with np.load(path, allow_pickle=False) as f:
+        return int(json.loads(str(f["meta"]))["step"])
 
 
 def _write_npz(path: str, arrays: dict) -> None:
@@ -204,10 +216,12 @@ def _read_export(path: str) -> dict:
 
 def load_export(run_dir: str, step: int | None = None) -> dict:
     """Nested dict of the light export (leading seed axis). Reads `export.npz`, or with `step`
-    `exports/<step>.npz`; where that export is missing (runs from before per-step exports) the
+    `exports/<step>.npz` (or `export.npz` if it is that step's); where that export is missing (runs from before per-step exports) the
     full checkpoint is restored and reduced instead."""
     from envs.schema import ConfigError
     path = os.path.join(run_dir, EXPORT) if step is None else os.path.join(_export_dir(run_dir), f"{int(step)}.npz")
+    if step is not None and not os.path.exists(path) and _latest_export_step(run_dir) == int(step):
+        path = os.path.join(run_dir, EXPORT)  # the latest export stands for its own step
     if os.path.exists(path):
         return _read_export(path)
     if step is not None and not os.path.isdir(os.path.join(_dir(run_dir), str(step))):

@@ -633,6 +633,22 @@ def test_warm_start_goes_on_from_a_light_export_and_refills_replay_first(irl_run
     fresh = warm_start.apply(dataclasses.replace(trainer, config=old_config),
                              train.init_states(trainer, [1]), [1], echo=said.append)
     assert int(fresh.policy_opt.count[0]) == 0 and "Adam starts afresh" in said[0]
+    # a copy holding the latest export alone (exports/ left behind, as a light copy may): the step
+    # resolves to that export's, and the export loads for it (session 47's device run failed here)
+    alone = tmp_path / "alone"
+    alone.mkdir()
+    for name in ("config.yaml", checkpoint.EXPORT):
+        shutil.copy(os.path.join(run_dir, name), alone / name)
+    latest = int(checkpoint.load_export(run_dir)["meta"]["step"])
+    assert checkpoint.export_steps(str(alone)) == [latest]
+    alone_overrides = [o for o in overrides if not o.startswith(("warm_start.step=", "train.total_steps="))]
+    for extra in ([], [f"warm_start.step={latest}"]):
+        alone_config = warm_start.resolve(cfg.from_dict(cfg.apply_overrides(
+            {}, [*alone_overrides, f"warm_start.from={alone}", f"train.total_steps={latest + 40}", *extra])))
+        assert alone_config.warm_start.step == latest
+        moved = warm_start.apply(dataclasses.replace(trainer, config=alone_config), train.init_states(trainer, [1]), [1],
+                                 echo=lambda *a: None)
+        assert int(moved.env_steps[0]) == latest
     # a sweep's export (rows point-major: 2 points x the run's seeds): warm_start.point picks the rows
     sweep = tmp_path / "sweep"
     shutil.copytree(run_dir, sweep, ignore=shutil.ignore_patterns("checkpoints"))
