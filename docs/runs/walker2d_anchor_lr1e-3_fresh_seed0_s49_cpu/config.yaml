@@ -6,7 +6,7 @@ env:
   reset_noise_scale: null
   rk4_stage_loop: true
 train:
-  total_steps: 2500000
+  total_steps: 5000000
   num_envs: 32
   log_every: 64000
   checkpoint_every: 128000
