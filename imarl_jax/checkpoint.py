@@ -119,7 +119,9 @@ def _restore_by_path(path: str, shapes, error: Exception):
         node = raw
         for key in key_path:
             name = getattr(key, "name", getattr(key, "key", getattr(key, "idx", None)))
-            if isinstance(node, dict):
+            if isinstance(node, dict) and name in _PACKED_REPLAY and name not in node and "obs" in node:
+                node = _packed_replay(node, name)
+            elif isinstance(node, dict):
                 node = node[name] if name in node else node.get(str(name))   # orbax may store int keys as str
             elif isinstance(node, (list, tuple)) and isinstance(name, int) and name < len(node):
                 node = node[name]
@@ -135,6 +137,21 @@ def _restore_by_path(path: str, shapes, error: Exception):
         return jax.device_put(np.asarray(node, shape.dtype), device)
 
     return jax.tree_util.tree_map_with_path(lookup, shapes)
+
+
+# Replay as written before session 50, one array per field: its packed arrays are built from them.
+_PACKED_REPLAY = {
+    "steps": ("obs", "action", "mu_mean", "mu_std"),
+    "visits": ("value", "vtbc", "rho", "far", "reward", "pi_mean", "pi_std"),
+    "ends": ("terminated", "truncated", "final_slot", "episode_step")}
+
+
+def _packed_replay(old: dict, name: str) -> np.ndarray:
+    if name == "ends":
+        return np.stack([np.asarray(old[k]).astype(np.int32) for k in _PACKED_REPLAY[name]], axis=-1)
+    agent_axis = np.ndim(old["obs"]) - 1   # [.., R, E, N, D]: per-(t, agent) scalars get a last axis
+    columns = [np.asarray(old[k], np.float32) for k in _PACKED_REPLAY[name]]
+    return np.concatenate([c[..., None] if c.ndim == agent_axis else c for c in columns], axis=-1)
 
 
 # ----------------------------------------------------------------------------- light export

@@ -4,6 +4,16 @@ Layout `[rows, E, N, ...]` with rows = capacity // E: row r holds one time step 
 environment, so an environment's steps are contiguous along axis 0 and "the next step" of an
 entry is the next row (modulo the ring). Insertion writes one row at `cursor`; nothing is rolled.
 
+The per-(t, agent) fields live in two packed arrays, by when they are written: `steps` (obs,
+action, behaviour policy: written once, at insertion, and rescaled once) and `visits` (V, V-tbc,
+rho, the far flag, the reward and the policy at the last visit: rewritten by every update that
+samples the entry, and the rewards by every reward update of GCL: a loop that rewrote a column
+of `steps` made XLA copy all the observations around it);
+the per-(t, environment) episode fields in a third, `ends`. Why: on a GPU an update is a chain of
+tiny kernels, about one gather, scatter or row write per array it touches (docs/RESULTS.md,
+session 50). The fields stay readable by name (`mem.obs`, `mem.rho`, ...:
+views), and `with_fields` writes whole fields (O(capacity): tests and amortised callers).
+
 Per-update work (sampling, write-back, the far-policy count) is O(minibatch). The O(capacity)
 operations, the V-tbc refresh by a reverse associative scan and the one-off state rescaling, are
 called at amortised intervals by the training loop.
@@ -21,24 +31,16 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+# Columns of `visits` (then pi_mean [A] and pi_std [A]) and of `ends`.
+VALUE, VTBC, RHO, FAR, REWARD, PI = 0, 1, 2, 3, 4, 5
+TERMINATED, TRUNCATED, FINAL_SLOT, EPISODE_STEP = 0, 1, 2, 3
+
 
 @struct.dataclass
 class ReplayMemory:
-    obs: jax.Array          # [R, E, N, D] (rescaled once the scaler is fitted)
-    action: jax.Array       # [R, E, N, A]
-    mu_mean: jax.Array      # [R, E, N, A] behaviour policy
-    mu_std: jax.Array
-    pi_mean: jax.Array      # [R, E, N, A] policy at the entry's last visit
-    pi_std: jax.Array
-    reward: jax.Array       # [R, E, N]
-    value: jax.Array        # [R, E, N] V(s_t) at the last visit
-    vtbc: jax.Array         # [R, E, N] V-tbc target
-    rho: jax.Array          # [R, E, N] importance weight at the last visit
-    far: jax.Array          # [R, E, N] bool: far-policy at the last visit
-    terminated: jax.Array   # [R, E] bool: s_{t+1} is terminal
-    truncated: jax.Array    # [R, E] bool: the episode was cut after this step
-    final_slot: jax.Array   # [R, E] int32: slot of s_final in final_obs (truncated rows)
-    episode_step: jax.Array  # [R, E] int32: index of this step within its episode
+    steps: jax.Array        # [R, E, N, D + 3A]: obs (rescaled once the scaler is fitted) | action | mu_mean | mu_std
+    visits: jax.Array       # [R, E, N, 5 + 2A]: V(s_t) | V-tbc | rho | far (0/1) | reward | pi_mean | pi_std
+    ends: jax.Array         # [R, E, 4] int32: terminated | truncated | final_slot | episode_step
     next_episode_step: jax.Array  # [E] int32: the index the next inserted step gets
     final_obs: jax.Array    # [F, E, N, D]
     final_value: jax.Array  # [F, E, N]
@@ -46,18 +48,73 @@ class ReplayMemory:
     cursor: jax.Array       # int32: next row to write
     size: jax.Array         # int32: filled rows
     far_count: jax.Array    # int32: far-policy (t, agent) samples in replay
+    obs_dim: int = struct.field(pytree_node=False, default=0)
 
     @property
     def rows(self) -> int:
-        return self.obs.shape[0]
+        return self.steps.shape[0]
 
     @property
     def num_envs(self) -> int:
-        return self.obs.shape[1]
+        return self.steps.shape[1]
 
     @property
     def num_agents(self) -> int:
-        return self.obs.shape[2]
+        return self.steps.shape[2]
+
+    @property
+    def act_dim(self) -> int:
+        return (self.steps.shape[-1] - self.obs_dim) // 3
+
+    def _columns(self) -> dict[str, tuple[str, int, int]]:
+        """name -> (packed array, first column, width); width 0: one column without its axis."""
+        d, a = self.obs_dim, self.act_dim
+        return {"obs": ("steps", 0, d), "action": ("steps", d, a), "mu_mean": ("steps", d + a, a),
+                "mu_std": ("steps", d + 2 * a, a), "reward": ("visits", REWARD, 0),
+                "value": ("visits", VALUE, 0), "vtbc": ("visits", VTBC, 0), "rho": ("visits", RHO, 0),
+                "far": ("visits", FAR, 0), "pi_mean": ("visits", PI, a), "pi_std": ("visits", PI + a, a),
+                "terminated": ("ends", TERMINATED, 0), "truncated": ("ends", TRUNCATED, 0),
+                "final_slot": ("ends", FINAL_SLOT, 0), "episode_step": ("ends", EPISODE_STEP, 0)}
+
+    def field(self, name: str) -> jax.Array:
+        """One stored field as its own array (a slice of a packed one)."""
+        array, start, width = self._columns()[name]
+        packed = getattr(self, array)
+        value = packed[..., start] if width == 0 else packed[..., start:start + width]
+        if name in ("far", "terminated", "truncated"):
+            return value > 0.5 if name == "far" else value.astype(bool)
+        return value
+
+    def with_fields(self, **fields) -> "ReplayMemory":
+        """Overwrite whole fields by name (O(capacity)); other arguments go to `replace`."""
+        columns = self._columns()
+        packed, rest = {}, {}
+        for name, value in fields.items():
+            if name not in columns:
+                rest[name] = value
+                continue
+            array, start, width = columns[name]
+            target = packed.get(array, getattr(self, array))
+            value = jnp.asarray(value).astype(target.dtype)
+            value = value[..., None] if width == 0 else value
+            packed[array] = jax.lax.dynamic_update_slice(target, value, (0,) * (target.ndim - 1) + (start,))
+        return self.replace(**packed, **rest)
+
+    obs = property(lambda self: self.field("obs"))
+    action = property(lambda self: self.field("action"))
+    mu_mean = property(lambda self: self.field("mu_mean"))
+    mu_std = property(lambda self: self.field("mu_std"))
+    reward = property(lambda self: self.field("reward"))
+    value = property(lambda self: self.field("value"))
+    vtbc = property(lambda self: self.field("vtbc"))
+    rho = property(lambda self: self.field("rho"))
+    far = property(lambda self: self.field("far"))
+    pi_mean = property(lambda self: self.field("pi_mean"))
+    pi_std = property(lambda self: self.field("pi_std"))
+    terminated = property(lambda self: self.field("terminated"))
+    truncated = property(lambda self: self.field("truncated"))
+    final_slot = property(lambda self: self.field("final_slot"))
+    episode_step = property(lambda self: self.field("episode_step"))
 
     def num_samples(self) -> jax.Array:
         """(t, agent) samples in replay."""
@@ -79,6 +136,7 @@ class Batch:
     reward: jax.Array     # [B, N]
     next_vtbc: jax.Array  # [B, N] V-tbc of s_{t+1} (0 if terminal, V(s_final) if truncated)
     bootstrap_own: jax.Array  # [B] bool: newest row of a running episode: use V(s_t) for s_{t+1}
+    visits: jax.Array | None = None  # [B, N, 5 + 2A] the entries' `visits` as sampled (for the write-back)
 
 
 def init(capacity: int, num_envs: int, num_agents: int, obs_dim: int, act_dim: int,
@@ -88,20 +146,18 @@ def init(capacity: int, num_envs: int, num_agents: int, obs_dim: int, act_dim: i
         raise ValueError("replay capacity must hold at least two time steps per environment")
     finals = rows // episode_length + 2
     f32 = jnp.float32
-    shape, ashape, sshape = (rows, num_envs, num_agents), (rows, num_envs, num_agents, act_dim), (rows, num_envs)
+    shape = (rows, num_envs, num_agents)
+    ones = jnp.ones(shape + (act_dim,), f32)
+    steps = jnp.zeros(shape + (obs_dim + 3 * act_dim,), f32).at[..., obs_dim + 2 * act_dim:].set(1.0)  # mu_std 1
+    visits = jnp.concatenate([jnp.zeros(shape + (2,), f32), jnp.ones(shape + (1,), f32),  # V, V-tbc; rho 1
+                              jnp.zeros(shape + (2 + act_dim,), f32), ones], axis=-1)      # far, reward, pi_mean; pi_std 1
     return ReplayMemory(
-        obs=jnp.zeros(shape + (obs_dim,), f32), action=jnp.zeros(ashape, f32),
-        mu_mean=jnp.zeros(ashape, f32), mu_std=jnp.ones(ashape, f32),
-        pi_mean=jnp.zeros(ashape, f32), pi_std=jnp.ones(ashape, f32),
-        reward=jnp.zeros(shape, f32), value=jnp.zeros(shape, f32), vtbc=jnp.zeros(shape, f32),
-        rho=jnp.ones(shape, f32), far=jnp.zeros(shape, bool),
-        terminated=jnp.zeros(sshape, bool), truncated=jnp.zeros(sshape, bool),
-        final_slot=jnp.zeros(sshape, jnp.int32),
-        episode_step=jnp.zeros(sshape, jnp.int32), next_episode_step=jnp.zeros((num_envs,), jnp.int32),
+        steps=steps, visits=visits, ends=jnp.zeros((rows, num_envs, 4), jnp.int32),
+        next_episode_step=jnp.zeros((num_envs,), jnp.int32),
         final_obs=jnp.zeros((finals, num_envs, num_agents, obs_dim), f32),
         final_value=jnp.zeros((finals, num_envs, num_agents), f32),
         final_cursor=jnp.zeros((num_envs,), jnp.int32),
-        cursor=jnp.int32(0), size=jnp.int32(0), far_count=jnp.int32(0))
+        cursor=jnp.int32(0), size=jnp.int32(0), far_count=jnp.int32(0), obs_dim=obs_dim)
 
 
 def insert(mem: ReplayMemory, obs, action, mu_mean, mu_std, reward, value, terminated, truncated,
@@ -124,18 +180,15 @@ def insert(mem: ReplayMemory, obs, action, mu_mean, mu_std, reward, value, termi
     # are computed from the count (`removed < 0` is always false) so that the write depends on the
     # read: XLA cannot order a read with no data path to the write, and copies the whole field to
     # keep the old one alive, every iteration (benchmarks/hlo_copies.py).
-    removed = jnp.sum(mem.far[row]).astype(jnp.int32)
-    cleared = jnp.broadcast_to(removed < 0, mem.far.shape[1:])
+    removed = jnp.sum(mem.visits[row, ..., FAR]).astype(jnp.int32)
+    cleared = jnp.broadcast_to(jnp.where(removed < 0, 1.0, 0.0), value.shape)
+    column = lambda x: x[..., None].astype(jnp.float32)  # noqa: E731
+    steps = jnp.concatenate([obs, action, mu_mean, mu_std], axis=-1)
+    visits = jnp.concatenate([column(value), column(value), column(jnp.ones_like(value)), column(cleared),
+                              column(reward), mu_mean, mu_std], axis=-1)
+    ends = jnp.stack([terminated.astype(jnp.int32), truncated.astype(jnp.int32), slot, mem.next_episode_step], -1)
     return mem.replace(
-        obs=put(mem.obs, obs), action=put(mem.action, action),
-        mu_mean=put(mem.mu_mean, mu_mean), mu_std=put(mem.mu_std, mu_std),
-        pi_mean=put(mem.pi_mean, mu_mean), pi_std=put(mem.pi_std, mu_std),
-        reward=put(mem.reward, reward), value=put(mem.value, value),
-        vtbc=put(mem.vtbc, value), rho=put(mem.rho, jnp.ones_like(value)),
-        far=put(mem.far, cleared),
-        terminated=put(mem.terminated, terminated), truncated=put(mem.truncated, truncated),
-        final_slot=put(mem.final_slot, slot),
-        episode_step=put(mem.episode_step, mem.next_episode_step),
+        steps=put(mem.steps, steps), visits=put(mem.visits, visits), ends=put(mem.ends, ends),
         next_episode_step=jnp.where(terminated | truncated, 0, mem.next_episode_step + 1),
         final_obs=final_obs_all, final_value=final_value_all,
         final_cursor=jnp.where(truncated, (slot + 1) % finals, slot),
@@ -147,12 +200,13 @@ def _next_vtbc(mem: ReplayMemory, rows: jax.Array, envs: jax.Array) -> tuple[jax
     """V-tbc of s_{t+1} for entries (rows, envs): 0 after a terminal step, V(s_final) after a
     truncation; and [B] whether the entry is the newest row of a running episode, whose successor
     is not stored yet: the update bootstraps it with its own V(s_t) from the current network
-    (`vracer.sample_losses`). Reading the cached V here instead would be a read of `mem.value`
-    with no data path to the write-back of `mem.value`, and XLA then copies the whole field on
-    every update to keep the old one alive (benchmarks/hlo_copies.py)."""
-    following = mem.vtbc[(rows + 1) % mem.rows, envs]
-    final = mem.final_value[mem.final_slot[rows, envs], envs]
-    terminated, truncated = mem.terminated[rows, envs], mem.truncated[rows, envs]
+    (`vracer.sample_losses`). Reading the cached V here instead would be a read of the stored V
+    with no data path to its write-back, and XLA then copies the whole field on every update to
+    keep the old one alive (benchmarks/hlo_copies.py)."""
+    following = mem.visits[(rows + 1) % mem.rows, envs, :, VTBC]
+    ends = mem.ends[rows, envs]
+    final = mem.final_value[ends[:, FINAL_SLOT], envs]
+    terminated, truncated = ends[:, TERMINATED] > 0, ends[:, TRUNCATED] > 0
     value = jnp.where(truncated[..., None], final, following)
     own = (rows == (mem.cursor - 1) % mem.rows) & ~terminated & ~truncated
     return jnp.where(terminated[..., None], 0.0, value), own
@@ -165,9 +219,11 @@ def sample(mem: ReplayMemory, key: jax.Array, batch_size: int) -> Batch:
     rows = jax.random.randint(k_row, (batch_size,), 0, jnp.maximum(mem.size, 1))
     envs = jax.random.randint(k_env, (batch_size,), 0, mem.num_envs)
     next_vtbc, bootstrap_own = _next_vtbc(mem, rows, envs)
-    return Batch(rows=rows, envs=envs, obs=mem.obs[rows, envs], action=mem.action[rows, envs],
-                 mu_mean=mem.mu_mean[rows, envs], mu_std=mem.mu_std[rows, envs],
-                 reward=mem.reward[rows, envs], next_vtbc=next_vtbc, bootstrap_own=bootstrap_own)
+    x, visits = mem.steps[rows, envs], mem.visits[rows, envs]  # one gather per packed array
+    d, a = mem.obs_dim, mem.act_dim
+    return Batch(rows=rows, envs=envs, obs=x[..., :d], action=x[..., d:d + a], mu_mean=x[..., d + a:d + 2 * a],
+                 mu_std=x[..., d + 2 * a:], reward=visits[..., REWARD], next_vtbc=next_vtbc,
+                 bootstrap_own=bootstrap_own, visits=visits)
 
 
 def _last_occurrence(rows: jax.Array, envs: jax.Array, num_envs: int) -> jax.Array:
@@ -179,28 +235,50 @@ def _last_occurrence(rows: jax.Array, envs: jax.Array, num_envs: int) -> jax.Arr
 
 
 def write_back(mem: ReplayMemory, batch: Batch, value, vtbc, rho, far, pi_mean, pi_std) -> ReplayMemory:
-    """Store what the update learned about the sampled entries; keep the far count incremental."""
+    """Store what the update learned about the sampled entries (one scatter of their `visits`);
+    keep the far count incremental."""
     unique = _last_occurrence(batch.rows, batch.envs, mem.num_envs)
     rows = jnp.where(unique, batch.rows, mem.rows)  # out of bounds: dropped
-    idx = (rows, batch.envs)
-    old_flags = mem.far[batch.rows, batch.envs]
-    old_far = jnp.sum(old_flags, axis=-1)
-    # Dropped duplicates write the old flags, so that the write depends on the read (see insert).
-    delta = jnp.sum(jnp.where(unique, jnp.sum(far, axis=-1) - old_far, 0)).astype(jnp.int32)
-    put = lambda array, new: array.at[idx].set(new, mode="drop")  # noqa: E731
-    return mem.replace(value=put(mem.value, value), vtbc=put(mem.vtbc, vtbc), rho=put(mem.rho, rho),
-                       far=put(mem.far, jnp.where(unique[:, None], far, old_flags)),
-                       pi_mean=put(mem.pi_mean, pi_mean), pi_std=put(mem.pi_std, pi_std),
+    old = mem.visits[batch.rows, batch.envs] if batch.visits is None else batch.visits
+    far = far.astype(jnp.float32)
+    delta = jnp.sum(jnp.where(unique, jnp.sum(far, axis=-1) - jnp.sum(old[..., FAR], axis=-1), 0)).astype(jnp.int32)
+    new = jnp.concatenate([value[..., None], vtbc[..., None], rho[..., None], far[..., None], old[..., REWARD:PI],
+                           pi_mean, pi_std], -1)
+    # Dropped duplicates write the old entries, so that the write depends on the read (see insert).
+    new = jnp.where(unique[:, None, None], new, old)
+    return mem.replace(visits=mem.visits.at[rows, batch.envs].set(new, mode="drop"),
                        far_count=mem.far_count + delta)
 
 
 def set_rewards(mem: ReplayMemory, reward: jax.Array) -> ReplayMemory:
-    return mem.replace(reward=reward)
+    return mem.with_fields(reward=reward)
 
 
-def refresh_final_values(mem: ReplayMemory, value_fn: Callable[[jax.Array], jax.Array]) -> ReplayMemory:
+def _selected(select, new, old):
+    return new if select is None else jnp.where(select, new, old)
+
+
+def recompute_rewards(mem: ReplayMemory, reward_fn: Callable, chunk_rows: int, select=None) -> ReplayMemory:
+    """Every stored reward from `reward_fn(obs, action, terminated)` ([c, E, N, D], [c, E, N, A],
+    [c, E] -> [c, E, N]), chunk by chunk in place: O(capacity), for amortised callers; with
+    `select` (traced bool; a sweep point's own interval) the old rewards stay where it is false. Chunks are
+    read by dynamic slices and written in place: `lax.map(batch_size=...)` reshaped the whole
+    observation field into chunks, a copy of it (CPU HLO: 0.9 GB per update). The shifted last
+    chunk rewrites rows with the values they already have."""
+    d, a = mem.obs_dim, mem.act_dim
+
+    def chunk(start, c, index, fresh, visits):
+        x = jax.lax.dynamic_slice_in_dim(mem.steps, start, c)
+        terminated = jax.lax.dynamic_slice_in_dim(mem.ends, start, c)[..., TERMINATED] > 0
+        old = jax.lax.dynamic_slice_in_dim(visits, start, c)[..., REWARD]
+        reward = _selected(select, reward_fn(x[..., :d], x[..., d:d + a], terminated).astype(visits.dtype), old)
+        return jax.lax.dynamic_update_slice(visits, reward[..., None], (start, 0, 0, REWARD))
+    return mem.replace(visits=over_row_chunks(mem.rows, chunk_rows, chunk, mem.visits, min_chunks=1))
+
+
+def refresh_final_values(mem: ReplayMemory, value_fn: Callable[[jax.Array], jax.Array], select=None) -> ReplayMemory:
     """Re-evaluate V(s_final) of stored truncation states with the current network (small ring)."""
-    return mem.replace(final_value=value_fn(mem.final_obs))
+    return mem.replace(final_value=_selected(select, value_fn(mem.final_obs), mem.final_value))
 
 
 def vtbc_coefficients(mem: ReplayMemory, gamma) -> tuple[jax.Array, jax.Array]:
@@ -211,10 +289,11 @@ def vtbc_coefficients(mem: ReplayMemory, gamma) -> tuple[jax.Array, jax.Array]:
     final = mem.final_value[mem.final_slot, jnp.arange(mem.num_envs)[None, :]]    # [R, E, N]
     truncated = mem.truncated[..., None]
     terminated = mem.terminated[..., None]
-    boundary_value = jnp.where(terminated, 0.0, jnp.where(truncated, final, mem.value))
+    value, reward = mem.value, mem.reward
+    boundary_value = jnp.where(terminated, 0.0, jnp.where(truncated, final, value))
     cut = terminated | truncated | newest
-    a_cut = mem.value + c * (mem.reward + gamma * boundary_value - mem.value)
-    a_link = mem.value + c * (mem.reward - mem.value)
+    a_cut = value + c * (reward + gamma * boundary_value - value)
+    a_link = value + c * (reward - value)
     return jnp.where(cut, a_cut, a_link), jnp.where(cut, 0.0, c * gamma)
 
 
@@ -225,16 +304,17 @@ def _compose(later, earlier):
     return a_earlier + b_earlier * a_later, b_earlier * b_later
 
 
-def refresh_vtbc(mem: ReplayMemory, gamma) -> ReplayMemory:
+def refresh_vtbc(mem: ReplayMemory, gamma, select=None) -> ReplayMemory:
     """Recompute every V-tbc target from the cached V, rho and rewards: O(capacity), amortised.
 
     Rolled into chronological order (oldest row first) for a reverse associative scan, then rolled
-    back; only the [R, E, N] coefficient arrays move, never the stored observations."""
+    back; only the [R, E, N] coefficient arrays move, never the stored observations. With
+    `select` false the old targets stay."""
     a, b = vtbc_coefficients(mem, gamma)
     oldest = jnp.where(mem.size < mem.rows, 0, mem.cursor)
     a, b = jnp.roll(a, -oldest, axis=0), jnp.roll(b, -oldest, axis=0)
     vtbc, _ = jax.lax.associative_scan(_compose, (a, b), reverse=True, axis=0)
-    return mem.replace(vtbc=jnp.roll(vtbc, oldest, axis=0))
+    return mem.with_fields(vtbc=_selected(select, jnp.roll(vtbc, oldest, axis=0), mem.vtbc))
 
 
 # Rows per chunk of the O(capacity) passes over the observations: a whole-field expression
@@ -263,11 +343,12 @@ def observation_moments(mem: ReplayMemory, chunk_rows: int = CHUNK_ROWS) -> tupl
     Two chunked passes (sum, then squared deviations from the mean: no cancellation), so nothing
     replay-sized is allocated."""
     count = jnp.maximum(mem.size * mem.num_envs * mem.num_agents, 1)
-    zero = jnp.zeros(mem.obs.shape[-1], mem.obs.dtype)
+    d = mem.obs_dim
+    zero = jnp.zeros(d, mem.steps.dtype)
 
     def moment(centre, power):
         def body(start, c, index, fresh, total):
-            x = jax.lax.dynamic_slice_in_dim(mem.obs, start, c)
+            x = jax.lax.dynamic_slice_in_dim(mem.steps, start, c)[..., :d]
             keep = (fresh & (index < mem.size))[:, None, None, None]
             return total + jnp.sum(jnp.where(keep, (x - centre) ** power, 0.0), axis=(0, 1, 2))
         return over_row_chunks(mem.rows, chunk_rows, body, zero) / count
@@ -278,13 +359,15 @@ def observation_moments(mem: ReplayMemory, chunk_rows: int = CHUNK_ROWS) -> tupl
 
 
 def rescale(mem: ReplayMemory, mean: jax.Array, std: jax.Array, chunk_rows: int = CHUNK_ROWS) -> ReplayMemory:
-    """(obs - mean) / std, in place chunk by chunk (the loop carries the one observation buffer)."""
-    def body(start, c, index, fresh, obs):
-        x = jax.lax.dynamic_slice_in_dim(obs, start, c)
+    """(obs - mean) / std, in place chunk by chunk (the loop carries the one `steps` buffer)."""
+    d = mem.obs_dim
+
+    def body(start, c, index, fresh, steps):
+        x = jax.lax.dynamic_slice_in_dim(steps, start, c)[..., :d]
         x = jnp.where(fresh[:, None, None, None], (x - mean) / std, x)  # the shifted last chunk
-        return jax.lax.dynamic_update_slice_in_dim(obs, x, start, 0)
-    obs = over_row_chunks(mem.rows, chunk_rows, body, mem.obs)
-    return mem.replace(obs=obs, final_obs=(mem.final_obs - mean) / std)
+        return jax.lax.dynamic_update_slice(steps, x, (start, 0, 0, 0))
+    steps = over_row_chunks(mem.rows, chunk_rows, body, mem.steps)
+    return mem.replace(steps=steps, final_obs=(mem.final_obs - mean) / std)
 
 
 # ----------------------------------------------------------------------------- whole episodes (GCL)
@@ -323,4 +406,6 @@ def episode_steps(mem: ReplayMemory, start: jax.Array, env: jax.Array, steps: in
     """obs [steps, N, D] and action [steps, N, A] of the episode of `env` starting at row `start`
     (rows past its length are whatever follows; mask them with the length)."""
     rows = (start + jnp.arange(steps)) % mem.rows
-    return mem.obs[rows, env], mem.action[rows, env]
+    x = mem.steps[rows, env]
+    d, a = mem.obs_dim, mem.act_dim
+    return x[..., :d], x[..., d:d + a]

@@ -396,10 +396,13 @@ class Trainer:
             state = state.replace(key=key)
 
             def reward_branch(s):
-                new = self._reward_update(s, hp, k_reward, step, demos)
                 mine = self._crossed(end * e, length * e, hp.gcl.reward_every)  # a sweep point's own interval
-                # Only leaves the update changed are selected (replay observations are not).
-                return jax.tree_util.tree_map(lambda a, b: b if a is b else jnp.where(mine, a, b), new, s)
+                new = self._reward_update(s, hp, k_reward, step, demos, select=mine)
+                # Only leaves the update changed are selected; replay was selected chunk by chunk
+                # (a whole-array select would copy the packed observations).
+                kept = jax.tree_util.tree_map(lambda a, b: b if a is b else jnp.where(mine, a, b),
+                                              new.replace(replay=s.replay), s)
+                return kept.replace(replay=new.replay)
             due = learned & self._crossed(end * e, length * e, self.config.gcl.reward_every)
             freeze = self.config.gcl.freeze_after
             if freeze is not None:  # static, so the cond stays a cond under the seed vmap
@@ -538,26 +541,21 @@ class Trainer:
         stay = gamma * hp.vracer.reward_scale * (absorbing + hp.vracer.reward_offset) / (1.0 - gamma)
         return rows + jnp.where(terminated[..., None], stay, 0.0)
 
-    def _refresh_rewards(self, state: TrainState, hp: HParams) -> TrainState:
+    def _refresh_rewards(self, state: TrainState, hp: HParams, select=None) -> TrainState:
         """Every replay reward (all entries, all agents) from the current reward network, then the
-        V-tbc targets from them: O(capacity), once per reward update."""
+        V-tbc targets from them: O(capacity), once per reward update. With `select` (a traced
+        bool) replay keeps its old rewards, targets and final values where it is false."""
         params, mem = state.gcl.params, state.replay
         absorbing = self._absorbing_reward(state)
 
-        # Chunks read by dynamic slices and written in place: `lax.map(batch_size=...)` reshaped
-        # the whole observation field into chunks, a copy of it (CPU HLO: 0.9 GB per update).
-        # The shifted last chunk rewrites rows with the values they already have.
-        def chunk(start, c, index, fresh, reward):
-            take = lambda x: jax.lax.dynamic_slice_in_dim(x, start, c)  # noqa: E731
-            rows = self._agent_rewards(self.reward_fn(params, take(mem.obs), take(mem.action)))
-            rows = self._policy_reward_rows(rows, hp, take(mem.terminated), absorbing)
-            return jax.lax.dynamic_update_slice_in_dim(reward, rows, start, 0)
-        reward = replay.over_row_chunks(mem.rows, self.config.gcl.refresh_chunk, chunk, mem.reward, min_chunks=1)
-        mem = replay.set_rewards(mem, reward)
-        mem = replay.refresh_final_values(mem, self._value_fn(state.policy_params))
-        return state.replace(replay=replay.refresh_vtbc(mem, hp.vracer.gamma))
+        def rewards(obs, action, terminated):
+            return self._policy_reward_rows(self._agent_rewards(self.reward_fn(params, obs, action)), hp,
+                                            terminated, absorbing)
+        mem = replay.recompute_rewards(mem, rewards, self.config.gcl.refresh_chunk, select)
+        mem = replay.refresh_final_values(mem, self._value_fn(state.policy_params), select)
+        return state.replace(replay=replay.refresh_vtbc(mem, hp.vracer.gamma, select))
 
-    def _reward_update(self, state: TrainState, hp: HParams, key: jax.Array, step, demos) -> TrainState:
+    def _reward_update(self, state: TrainState, hp: HParams, key: jax.Array, step, demos, select=None) -> TrainState:
         cfg = self.config.gcl
         inserts = cfg.background_inserts
         newest = replay.finished_episodes(state.replay, inserts)
@@ -579,7 +577,7 @@ class Trainer:
         m = state.metrics
         metrics = m.replace(reward={k: m.reward[k] + stats[k] for k in self.reward_stats},
                             reward_updates=m.reward_updates + 1)
-        return self._refresh_rewards(state.replace(gcl=g, metrics=metrics), hp)
+        return self._refresh_rewards(state.replace(gcl=g, metrics=metrics), hp, select)
 
     def _learn(self, state: TrainState, hp: HParams, key: jax.Array) -> TrainState:
         cfg = self.config

@@ -210,22 +210,31 @@ def test_evaluate_scores_an_irl_policy_under_its_own_seed_reward(irl_run, capsys
 
 
 def test_freeze_after_stops_the_reward_and_the_policy_trains_on(irl_run, tmp_path):
-    """gcl.freeze_after: the run equals the unfrozen one up to that step (its checkpoint there),
-    then the reward keeps those parameters while the policy goes on learning against them."""
+    """gcl.freeze_after: the reward updates at the unfrozen run's steps up to the freeze, then
+    keeps its parameters while the policy goes on learning against them. Not bitwise against the
+    unfrozen run: the two are different programs, and under the suite's XLA flags their summation
+    orders may differ by an ulp (the scaler's moments, session 50), which 20 reward updates of
+    this tiny run amplify."""
     config, run_dir, _ = irl_run
     assert 120 in checkpoint.steps(run_dir)
     frozen = cfg.from_dict(cfg.apply_overrides({}, [*TINY_IRL, f"gcl.demos={config.gcl.demos}", "gcl.freeze_after=120"]))
     runner.run(frozen, str(tmp_path / "run"), num_seeds=2, progress=False, echo=lambda *a: None)
-    _, at_freeze, _ = checkpoint.restore(run_dir, step=120)
+    _, at_freeze, _ = checkpoint.restore(str(tmp_path / "run"), step=120)
+    _, unfrozen, _ = checkpoint.restore(run_dir, step=120)
     _, end, _ = checkpoint.restore(str(tmp_path / "run"))
     for a, b in zip(jax.tree_util.tree_leaves(at_freeze.gcl.params), jax.tree_util.tree_leaves(end.gcl.params)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    assert int(end.env_steps[0]) == 240 and int(end.gcl.num_updates[0]) == int(at_freeze.gcl.num_updates[0]) == 40
+    assert int(end.env_steps[0]) == 240
+    assert int(end.gcl.num_updates[0]) == int(at_freeze.gcl.num_updates[0]) == int(unfrozen.gcl.num_updates[0]) == 40
     moved = [not np.array_equal(np.asarray(a), np.asarray(b))
              for a, b in zip(jax.tree_util.tree_leaves(at_freeze.policy_params), jax.tree_util.tree_leaves(end.policy_params))]
     assert all(moved)
     rows = [json.loads(line) for line in open(tmp_path / "run" / "metrics.jsonl")]
-    assert [r["reward_updates"] for r in rows if r["seed"] == 0][-1] == 40
+    plain = [json.loads(line) for line in open(os.path.join(run_dir, "metrics.jsonl"))]
+    counts = lambda rs: [r["reward_updates"] for r in rs if r["seed"] == 0]  # noqa: E731
+    assert counts(rows) == [0, 20, 40, 40, 40, 40] and counts(plain) == [0, 20, 40, 60, 80, 100]
+    first = lambda rs: [r["episode_return"] for r in rs if r["env_steps"] == 40]  # noqa: E731
+    assert first(rows) == first(plain)  # before any reward update and any rescaled step
     with pytest.raises(cfg.ConfigError, match="gcl.freeze_after"):
         cfg.from_dict(cfg.apply_overrides({}, ["gcl.freeze_after=-5"]))
 
@@ -504,7 +513,8 @@ def test_program_allocates_nothing_replay_sized_beyond_the_state(tmp_path):
     state = jax.eval_shape(lambda: train.init_states(trainer, [0, 1]))
     n = trainer.learning_starts() + 2 * trainer.block_length  # the scaler fit and GCL start run
     memory = train.make_advance(trainer, n).lower(state, hp, jnp.int32(0), demos).compile().memory_analysis()
-    obs_bytes = state.replay.obs.size * state.replay.obs.dtype.itemsize
+    steps = state.replay.steps  # obs | action | mu_mean | mu_std | reward
+    obs_bytes = steps.size // steps.shape[-1] * state.replay.obs_dim * steps.dtype.itemsize
     assert memory.temp_size_in_bytes < 0.5 * obs_bytes, (memory.temp_size_in_bytes, obs_bytes)
 
 
@@ -762,7 +772,7 @@ def test_absorbing_state_prices_a_termination_in_the_objective_and_in_the_policy
     hp = trainer.hparams()
     hp = hp.replace(vracer=hp.vracer.replace(reward_scale=jnp.float32(2.0), reward_offset=jnp.float32(0.1)))
     terminated = jnp.zeros(state.replay.terminated.shape, bool).at[3, 1].set(True)
-    state = state.replace(replay=state.replay.replace(terminated=terminated))
+    state = state.replace(replay=state.replay.with_fields(terminated=terminated))
     refreshed = trainer._refresh_rewards(state, hp)
     own = np.asarray(trainer.reward_fn(params, state.replay.obs, state.replay.action), np.float64)
     gamma = float(hp.vracer.gamma)

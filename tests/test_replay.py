@@ -57,7 +57,7 @@ def test_vtbc_refresh_matches_sequential_reference(steps):
     trunc = {(5, 1), (8, 0), (15, 1), (22, 0), (25, 1)}
     mem, log = fill(mem, steps, rng, term, trunc)
     rho = rng.uniform(0.2, 2.0, size=mem.rho.shape).astype(np.float32)
-    mem = mem.replace(rho=jnp.asarray(rho))
+    mem = mem.with_fields(rho=jnp.asarray(rho))
     gamma = 0.9
     got = np.asarray(replay.refresh_vtbc(mem, gamma).vtbc)
     rows = mem.rows
@@ -128,7 +128,7 @@ def test_chunked_moments_and_rescaling_against_numpy(chunk_rows):
     rng = np.random.default_rng(4)
     mem = replay.init(capacity=80, num_envs=E, num_agents=N, obs_dim=D, act_dim=A, episode_length=100)
     mem, _ = fill(mem, 27, rng)
-    mem = mem.replace(obs=mem.obs + 50.0)  # a large offset: sums of squares would cancel
+    mem = mem.with_fields(obs=mem.obs + 50.0)  # a large offset: sums of squares would cancel
     mean, std = replay.observation_moments(mem, chunk_rows)
     filled = np.asarray(mem.obs[:27]).reshape(-1, D).astype(np.float64)
     np.testing.assert_allclose(np.asarray(mean), filled.mean(0), rtol=1e-6)

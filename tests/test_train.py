@@ -189,7 +189,7 @@ def test_no_replay_sized_copy_runs_per_iteration(trainer):
     state = jax.eval_shape(lambda: train.init_states(trainer, [0]))
     n = trainer.learning_starts() + 2 * trainer.block_length
     hlo = train.make_advance(trainer, n).lower(state, hp, jnp.int32(0)).compile().as_text()
-    rows, envs = state.replay.value.shape[1:3]
+    rows, envs = state.replay.visits.shape[1:3]
     replay_shaped = re.compile(rf"\[(1,)?{rows},{envs}[,\]]")
     copies = hlo_copies.large_copies(hlo, 0)
     assert any(c["runs_per_call"] >= n for c in copies)  # the count of runs does reach the iteration scan
@@ -198,7 +198,7 @@ def test_no_replay_sized_copy_runs_per_iteration(trainer):
     # Nor a copy of the stored observations once per block (session 7: a cond that chose between
     # a filling and a learning block copied all of replay on every block).
     blocks = n // trainer.block_length
-    obs_shaped = re.compile(rf"\[(1,)?{rows},{envs},{state.replay.obs.shape[3]},{state.replay.obs.shape[4]}\]")
+    obs_shaped = re.compile(rf"\[(1,)?{rows},{envs},{state.replay.steps.shape[3]},{state.replay.steps.shape[4]}\]")
     per_block = [c for c in copies if c["runs_per_call"] >= blocks and obs_shaped.search(c["shape"])]
     assert not per_block, per_block
     # The launch count: on the CPU, JAX's threefry hash is a rolled 5-trip loop (unrolled on a
@@ -387,6 +387,37 @@ def test_a_checkpoint_from_before_an_optional_state_field_restores(tmp_path):
     with pytest.raises(ValueError):
         checkpoint.restore_tree(str(tmp_path / "checkpoints" / "5"),
                                 jax.eval_shape(lambda: After(Inner(w=jnp.zeros((3, 3))), old.count, Inner(jnp.zeros(2)))))
+
+
+def test_a_checkpoint_with_replay_fields_unpacked_restores_packed(tmp_path):
+    """Checkpoints written before session 50 hold one replay array per field; they restore into
+    the packed `steps`, `visits` and `ends` with every field where it was."""
+    from flax import struct
+
+    names = ("obs", "action", "mu_mean", "mu_std", "pi_mean", "pi_std", "reward", "value", "vtbc", "rho", "far",
+             "terminated", "truncated", "final_slot", "episode_step")
+    rest = ("next_episode_step", "final_obs", "final_value", "final_cursor", "cursor", "size", "far_count")
+    Old = struct.dataclass(type("OldReplay", (), {"__annotations__": {k: jax.Array for k in names + rest}}))
+
+    @struct.dataclass
+    class Holder:
+        replay: object
+
+    rng = np.random.default_rng(5)
+    mem = replay.init(capacity=12, num_envs=2, num_agents=3, obs_dim=4, act_dim=2, episode_length=3)
+    mem = mem.with_fields(**{k: rng.normal(size=mem.field(k).shape) for k in ("obs", "action", "mu_mean", "mu_std",
+                                                                         "pi_mean", "pi_std", "reward", "value",
+                                                                         "vtbc", "rho")},
+                          far=rng.uniform(size=mem.far.shape) < 0.5, terminated=rng.uniform(size=(6, 2)) < 0.3,
+                          truncated=rng.uniform(size=(6, 2)) < 0.3, final_slot=rng.integers(0, 4, (6, 2)),
+                          episode_step=rng.integers(0, 3, (6, 2)))
+    batched = jax.tree_util.tree_map(lambda x: jnp.stack([x, x]), mem)  # a seed axis, as runs save
+    old = Holder(replay=Old(**{k: batched.field(k) for k in names}, **{k: getattr(batched, k) for k in rest}))
+    checkpoint.save(str(tmp_path), old, step=3)
+    back = checkpoint.restore_tree(str(tmp_path / "checkpoints" / "3"), jax.eval_shape(lambda: Holder(replay=batched)))
+    for name in ("steps", "visits", "ends") + rest:
+        np.testing.assert_array_equal(getattr(back.replay, name), getattr(batched, name), err_msg=name)
+    assert back.replay.obs_dim == 4 and back.replay.ends.dtype == jnp.int32
 
 
 def test_a_checkpoint_from_before_the_learned_return_sums_restores_them_as_zeros(tmp_path):

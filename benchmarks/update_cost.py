@@ -1,0 +1,129 @@
+"""Where one V-RACER policy update's time goes: microseconds per update of variants, one JSON line each.
+
+    python benchmarks/update_cost.py [--config configs/swarm_rl.yaml] [--updates 2000]
+                                     [--variants update no_write_back ...] [--set k=v ...]
+
+Fills replay past a small start size, then times a compiled loop of `--updates` policy updates of
+one seed, nothing else in it (no environment step, no replay insert), for each variant:
+- `update`: `vracer.update` as training runs it;
+- `unroll8`: the same loop unrolled 8 updates per trip (what a loop trip costs on a GPU);
+- `no_write_back`: sample, loss, gradient and Adam, no write-back to replay;
+- `fixed_batch`: loss, gradient and Adam on one batch sampled before the loop (no replay access);
+- `adam_only`: the Adam step on a gradient made from the parameters (no network).
+The differences between variants bound what each part costs. Run it from two checkouts on one
+card to compare two versions of the update (session 50: replay fields packed or not).
+"""
+
+import argparse
+import json
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+
+import iteration_cost  # noqa: E402
+from imarl_jax import config as cfg  # noqa: E402
+from imarl_jax import replay, vracer  # noqa: E402
+
+VARIANTS = ("update", "unroll8", "no_write_back", "fixed_batch", "adam_only")
+
+
+def _learn_step(params, opt, refer, batch, trainer, hp):
+    """vracer.update after its sampling, before its write-back; returns (params, opt, loss, aux)."""
+    cfg_v = trainer.config.vracer
+    beta = jnp.where(refer.num_updates.astype(jnp.float32) < hp.value_warmup, 0.0, refer.beta)
+
+    def loss_fn(p):
+        losses, aux = vracer.sample_losses(p, trainer.policy, batch, hp.gamma, beta, refer.cutoff,
+                                           cfg_v.log_rho_clip, hp.mean_penalty)
+        return jnp.sum(losses), aux
+
+    (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
+    direction, opt = trainer.optimizer.update(grads, opt, params)
+    params = jax.tree_util.tree_map(lambda p, d: p - refer.learning_rate * d, params, direction)
+    return params, opt, loss, aux
+
+
+def _next_refer(refer, hp, mem):
+    num_updates = refer.num_updates + 1
+    learning_rate, cutoff = vracer.schedules(hp, num_updates)
+    beta = vracer.next_beta(refer.beta, learning_rate, mem.off_policy_fraction(), hp.target_off_policy)
+    return vracer.ReferState(beta=beta, cutoff=cutoff, learning_rate=learning_rate, num_updates=num_updates)
+
+
+def make_loop(variant: str, trainer, hp, num_updates: int, batch0):
+    b = trainer.config.vracer.batch_size
+    cfg_v = trainer.config.vracer
+
+    def body(i, carry):
+        params, opt, mem, refer, loss_sum = carry
+        key = jax.random.fold_in(jax.random.PRNGKey(7), i)
+        if variant in ("update", "unroll8"):
+            params, opt, mem, refer, stats = vracer.update(params, opt, mem, refer, key, hp, trainer.policy,
+                                                           trainer.optimizer, b, cfg_v.log_rho_clip)
+            loss = stats["loss"]
+        elif variant == "no_write_back":
+            batch = replay.sample(mem, key, b)
+            params, opt, loss, _ = _learn_step(params, opt, refer, batch, trainer, hp)
+            refer = _next_refer(refer, hp, mem)
+        elif variant == "fixed_batch":
+            params, opt, loss, _ = _learn_step(params, opt, refer, batch0, trainer, hp)
+            refer = _next_refer(refer, hp, mem)
+        elif variant == "adam_only":
+            grads = jax.tree_util.tree_map(lambda p: 1e-3 * p + i.astype(jnp.float32), params)
+            direction, opt = trainer.optimizer.update(grads, opt, params)
+            params = jax.tree_util.tree_map(lambda p, d: p - refer.learning_rate * d, params, direction)
+            loss = jnp.float32(0)
+        return params, opt, mem, refer, loss_sum + loss
+
+    unroll = 8 if variant == "unroll8" else 1
+
+    @jax.jit
+    def loop(params, opt, mem, refer):
+        return jax.lax.fori_loop(0, num_updates, body, (params, opt, mem, refer, jnp.float32(0)),
+                                 unroll=unroll)
+    return loop
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--config", default="configs/swarm_rl.yaml")
+    parser.add_argument("--updates", type=int, default=2000)
+    parser.add_argument("--variants", nargs="+", choices=VARIANTS, default=list(VARIANTS))
+    parser.add_argument("--set", action="append", default=[])
+    args = parser.parse_args(argv)
+    config, trainer, hp, demos, state, first, n, advance = iteration_cost.prepare(
+        args.config, args.set, 1, 1, "learn")
+    state, _ = advance(state, hp, jnp.int32(first), demos)   # a few updates in: a realistic replay
+    state = jax.tree_util.tree_map(lambda x: x[0], state)     # one seed, unbatched
+    hp = hp.vracer if hasattr(hp, "vracer") else hp
+    hp = jax.tree_util.tree_map(lambda x: x[0] if getattr(x, "ndim", 0) else x, hp)
+    mem = state.replay
+    batch0 = replay.sample(mem, jax.random.PRNGKey(3), config.vracer.batch_size)
+    losses = {}
+    for variant in args.variants:
+        loop = make_loop(variant, trainer, hp, args.updates, batch0)
+        start = time.perf_counter()
+        out = jax.block_until_ready(loop(state.policy_params, state.policy_opt, mem, state.refer))
+        compile_s = time.perf_counter() - start
+        start = time.perf_counter()
+        out = jax.block_until_ready(loop(state.policy_params, state.policy_opt, mem, state.refer))
+        wall = time.perf_counter() - start
+        losses[variant] = float(out[-1])
+        record = {"benchmark": "update_cost", "config": args.config, "variant": variant, "updates": args.updates,
+                  "us_per_update": 1e6 * wall / args.updates, "updates_per_s": args.updates / wall,
+                  "compile_and_first_call_s": compile_s, "loss_sum": losses[variant],
+                  "device": getattr(jax.devices()[0], "device_kind", "cpu"), "jax": jax.__version__,
+                  "xla_flags": os.environ.get("XLA_FLAGS", "")}
+        print(json.dumps(record), flush=True)
+
+
+main = cfg.cli_main(main)  # a bad --set: one line, exit code 2
+
+if __name__ == "__main__":
+    main()
