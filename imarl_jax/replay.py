@@ -214,10 +214,11 @@ def _next_vtbc(mem: ReplayMemory, rows: jax.Array, envs: jax.Array) -> tuple[jax
 
 def sample(mem: ReplayMemory, key: jax.Array, batch_size: int) -> Batch:
     """Uniform over stored (time step, environment) pairs, every agent of each ("tuple" sampling).
-    randint's upper bound is exclusive, so the last row and the last environment are reachable."""
-    k_row, k_env = jax.random.split(key)
-    rows = jax.random.randint(k_row, (batch_size,), 0, jnp.maximum(mem.size, 1))
-    envs = jax.random.randint(k_env, (batch_size,), 0, mem.num_envs)
+    randint's upper bound is exclusive, so the last row and the last environment are reachable.
+    One draw of a flat pair index (not a row and an environment apart): one random stream, so
+    fewer kernels per update on a GPU."""
+    pair = jax.random.randint(key, (batch_size,), 0, jnp.maximum(mem.size, 1) * mem.num_envs)
+    rows, envs = pair // mem.num_envs, pair % mem.num_envs
     next_vtbc, bootstrap_own = _next_vtbc(mem, rows, envs)
     x, visits = mem.steps[rows, envs], mem.visits[rows, envs]  # one gather per packed array
     d, a = mem.obs_dim, mem.act_dim

@@ -583,16 +583,18 @@ class Trainer:
         cfg = self.config
         hp = hp.vracer
 
+        n = self.updates_per_iteration
+        keys = jax.random.split(key, n)  # one hash for all n updates, not one per update
+
         def one_update(i, carry):
             params, opt, mem, refer, loss = carry
             params, opt, mem, refer, stats = vracer.update(
-                params, opt, mem, refer, jax.random.fold_in(key, i), hp, self.policy, self.optimizer,
+                params, opt, mem, refer, keys[i], hp, self.policy, self.optimizer,
                 cfg.vracer.batch_size, cfg.vracer.log_rho_clip)
             return params, opt, mem, refer, loss + stats["loss"]
 
         carry = (state.policy_params, state.policy_opt, state.replay, state.refer, jnp.float32(0))
         # Unrolled when short: a loop on a GPU waits for its predicate on the host every trip.
-        n = self.updates_per_iteration
         params, opt, mem, refer, loss = jax.lax.fori_loop(0, n, one_update, carry, unroll=n <= 8)
         metrics = state.metrics.replace(loss=state.metrics.loss + loss, updates=state.metrics.updates + n)
         return state.replace(policy_params=params, policy_opt=opt, replay=mem, refer=refer, metrics=metrics)
