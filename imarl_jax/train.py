@@ -594,8 +594,9 @@ class Trainer:
             return params, opt, mem, refer, loss + stats["loss"]
 
         carry = (state.policy_params, state.policy_opt, state.replay, state.refer, jnp.float32(0))
-        # Unrolled when short: a loop on a GPU waits for its predicate on the host every trip.
-        params, opt, mem, refer, loss = jax.lax.fori_loop(0, n, one_update, carry, unroll=n <= 8)
+        # Unrolled up to 8 updates per trip: a loop on a GPU waits for its predicate on the host
+        # every trip (with 32 environments, 32 updates per iteration: 4 trips, not 32).
+        params, opt, mem, refer, loss = jax.lax.fori_loop(0, n, one_update, carry, unroll=min(n, 8))
         metrics = state.metrics.replace(loss=state.metrics.loss + loss, updates=state.metrics.updates + n)
         return state.replace(policy_params=params, policy_opt=opt, replay=mem, refer=refer, metrics=metrics)
 
