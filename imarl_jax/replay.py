@@ -4,15 +4,15 @@ Layout `[rows, E, N, ...]` with rows = capacity // E: row r holds one time step 
 environment, so an environment's steps are contiguous along axis 0 and "the next step" of an
 entry is the next row (modulo the ring). Insertion writes one row at `cursor`; nothing is rolled.
 
-The per-(t, agent) fields live in two packed arrays, by when they are written: `steps` (obs,
-action, behaviour policy: written once, at insertion, and rescaled once) and `visits` (V, V-tbc,
-rho, the far flag, the reward and the policy at the last visit: rewritten by every update that
-samples the entry, and the rewards by every reward update of GCL: a loop that rewrote a column
-of `steps` made XLA copy all the observations around it);
-the per-(t, environment) episode fields in a third, `ends`. Why: on a GPU an update is a chain of
-tiny kernels, about one gather, scatter or row write per array it touches (docs/RESULTS.md,
-session 50). The fields stay readable by name (`mem.obs`, `mem.rho`, ...:
-views), and `with_fields` writes whole fields (O(capacity): tests and amortised callers).
+The fields live in three packed arrays, grouped by when they are written: `steps` (obs, action,
+behaviour policy: written at insertion, rescaled once), `visits` (V, V-tbc, rho, far flag, reward
+and the policy at the last visit: rewritten by every update that samples the entry, the rewards by
+every reward update) and `ends` (per time step and environment: terminated, truncated, final
+slot, episode step). Why: on a GPU an update is a chain of tiny kernels, about one per array it
+gathers from or scatters to, so one array per field cost a kernel per field (docs/RESULTS.md,
+session 50). The reward sits in `visits`, not `steps`: a loop that rewrote a column of `steps`
+made XLA copy all the stored observations around it. Fields are read by name (`mem.obs`,
+`mem.rho`, ...: views) and written whole with `with_fields` (O(capacity): tests and amortised callers).
 
 Per-update work (sampling, write-back, the far-policy count) is O(minibatch). The O(capacity)
 operations, the V-tbc refresh by a reverse associative scan and the one-off state rescaling, are
