@@ -636,8 +636,9 @@ class Trainer:
         k = min(SATURATION_ROWS, mem.rows)
         back = jnp.arange(k)
         rows = (mem.cursor - 1 - back) % mem.rows
-        weight = jnp.broadcast_to((back < mem.size)[:, None, None], (k,) + mem.mu_mean.shape[1:3])
-        stats = vracer.saturation(self.policy, mem.mu_mean[rows], mem.mu_std[rows], weight.astype(jnp.float32))
+        weight = jnp.broadcast_to((back < mem.size)[:, None, None], (k,) + mem.steps.shape[1:3])
+        recent = mem.replace(steps=mem.steps[rows])  # those rows first, then their fields (views)
+        stats = vracer.saturation(self.policy, recent.mu_mean, recent.mu_std, weight.astype(jnp.float32))
         return {key: jnp.where(mem.size > 0, v, jnp.nan) for key, v in stats.items()}
 
     def summarise(self, state: TrainState) -> dict:
