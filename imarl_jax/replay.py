@@ -251,10 +251,6 @@ def write_back(mem: ReplayMemory, batch: Batch, value, vtbc, rho, far, pi_mean, 
                        far_count=mem.far_count + delta)
 
 
-def set_rewards(mem: ReplayMemory, reward: jax.Array) -> ReplayMemory:
-    return mem.with_fields(reward=reward)
-
-
 def _selected(select, new, old):
     return new if select is None else jnp.where(select, new, old)
 
