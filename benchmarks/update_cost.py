@@ -34,26 +34,8 @@ VARIANTS = ("update", "unroll8", "no_write_back", "fixed_batch", "adam_only")
 
 
 def _learn_step(params, opt, refer, batch, trainer, hp):
-    """vracer.update after its sampling, before its write-back; returns (params, opt, loss, aux)."""
-    cfg_v = trainer.config.vracer
-    beta = jnp.where(refer.num_updates.astype(jnp.float32) < hp.value_warmup, 0.0, refer.beta)
-
-    def loss_fn(p):
-        losses, aux = vracer.sample_losses(p, trainer.policy, batch, hp.gamma, beta, refer.cutoff,
-                                           cfg_v.log_rho_clip, hp.mean_penalty)
-        return jnp.sum(losses), aux
-
-    (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
-    direction, opt = trainer.optimizer.update(grads, opt, params)
-    params = jax.tree_util.tree_map(lambda p, d: p - refer.learning_rate * d, params, direction)
-    return params, opt, loss, aux
-
-
-def _next_refer(refer, hp, mem):
-    num_updates = refer.num_updates + 1
-    learning_rate, cutoff = vracer.schedules(hp, num_updates)
-    beta = vracer.next_beta(refer.beta, learning_rate, mem.off_policy_fraction(), hp.target_off_policy)
-    return vracer.ReferState(beta=beta, cutoff=cutoff, learning_rate=learning_rate, num_updates=num_updates)
+    return vracer.gradient_step(params, opt, refer, batch, hp, trainer.policy, trainer.optimizer,
+                                trainer.config.vracer.log_rho_clip)
 
 
 def make_loop(variant: str, trainer, hp, num_updates: int, batch0):
@@ -70,10 +52,10 @@ def make_loop(variant: str, trainer, hp, num_updates: int, batch0):
         elif variant == "no_write_back":
             batch = replay.sample(mem, key, b)
             params, opt, loss, _ = _learn_step(params, opt, refer, batch, trainer, hp)
-            refer = _next_refer(refer, hp, mem)
+            refer = vracer.next_refer(refer, hp, mem)
         elif variant == "fixed_batch":
             params, opt, loss, _ = _learn_step(params, opt, refer, batch0, trainer, hp)
-            refer = _next_refer(refer, hp, mem)
+            refer = vracer.next_refer(refer, hp, mem)
         elif variant == "adam_only":
             grads = jax.tree_util.tree_map(lambda p: 1e-3 * p + i.astype(jnp.float32), params)
             direction, opt = trainer.optimizer.update(grads, opt, params)

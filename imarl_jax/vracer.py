@@ -136,11 +136,9 @@ def sample_losses(params, policy: Policy, batch: replay.Batch, gamma, beta, cuto
     return value_loss + policy_loss + penalty, aux
 
 
-def update(params, opt_state, mem: replay.ReplayMemory, refer: ReferState, key: jax.Array, hp: HParams,
-           policy: Policy, optimizer: optax.GradientTransformation, batch_size: int, log_rho_clip: float):
-    """One V-RACER/ReF-ER policy update; returns (params, opt_state, mem, refer, stats)."""
-    batch = replay.sample(mem, key, batch_size)
-
+def gradient_step(params, opt_state, refer: ReferState, batch: replay.Batch, hp: HParams, policy: Policy,
+                  optimizer: optax.GradientTransformation, log_rho_clip: float):
+    """Loss, gradient and Adam step on one minibatch; returns (params, opt_state, loss, aux)."""
     # During the value warm-up beta is 0 in the loss: no policy term, the full KL to the behaviour.
     beta = jnp.where(refer.num_updates.astype(jnp.float32) < hp.value_warmup, 0.0, refer.beta)
 
@@ -152,13 +150,26 @@ def update(params, opt_state, mem: replay.ReplayMemory, refer: ReferState, key: 
     (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
     direction, opt_state = optimizer.update(grads, opt_state, params)
     params = jax.tree_util.tree_map(lambda p, d: p - refer.learning_rate * d, params, direction)
-    mem = replay.write_back(mem, batch, aux["value"], aux["vtbc"], aux["rho"], aux["far"],
-                            aux["pi_mean"], aux["pi_std"])
+    return params, opt_state, loss, aux
+
+
+def next_refer(refer: ReferState, hp: HParams, mem: replay.ReplayMemory) -> ReferState:
+    """The ReF-ER schedules after one more update (beta from replay's far fraction)."""
     num_updates = refer.num_updates + 1
     learning_rate, cutoff = schedules(hp, num_updates)
     beta = next_beta(refer.beta, learning_rate, mem.off_policy_fraction(), hp.target_off_policy)
-    refer = ReferState(beta=beta, cutoff=cutoff, learning_rate=learning_rate, num_updates=num_updates)
-    return params, opt_state, mem, refer, {"loss": loss}
+    return ReferState(beta=beta, cutoff=cutoff, learning_rate=learning_rate, num_updates=num_updates)
+
+
+def update(params, opt_state, mem: replay.ReplayMemory, refer: ReferState, key: jax.Array, hp: HParams,
+           policy: Policy, optimizer: optax.GradientTransformation, batch_size: int, log_rho_clip: float):
+    """One V-RACER/ReF-ER policy update; returns (params, opt_state, mem, refer, stats)."""
+    batch = replay.sample(mem, key, batch_size)
+    params, opt_state, loss, aux = gradient_step(params, opt_state, refer, batch, hp, policy, optimizer,
+                                                 log_rho_clip)
+    mem = replay.write_back(mem, batch, aux["value"], aux["vtbc"], aux["rho"], aux["far"],
+                            aux["pi_mean"], aux["pi_std"])
+    return params, opt_state, mem, next_refer(refer, hp, mem), {"loss": loss}
 
 
 def make_optimizer(config) -> optax.GradientTransformation:
