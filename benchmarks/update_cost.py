@@ -9,7 +9,9 @@ one seed, nothing else in it (no environment step, no replay insert), for each v
 - `unroll8`: the same loop unrolled 8 updates per trip (what a loop trip costs on a GPU);
 - `no_write_back`: sample, loss, gradient and Adam, no write-back to replay;
 - `fixed_batch`: loss, gradient and Adam on one batch sampled before the loop (no replay access);
-- `adam_only`: the Adam step on a gradient made from the parameters (no network).
+- `adam_only`: the Adam step on a gradient made from the parameters (no network);
+- `flat_update`, `flat_fixed_batch`: `update` and `fixed_batch` with Adam over one flat vector of
+  all parameters (`optax.flatten`: one fused Adam instead of one per parameter array).
 The differences between variants bound what each part costs. Run it from two checkouts on one
 card to compare two versions of the update (session 50: replay fields packed or not).
 """
@@ -25,40 +27,39 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
+import optax  # noqa: E402
 
 import iteration_cost  # noqa: E402
 from imarl_jax import config as cfg  # noqa: E402
 from imarl_jax import replay, vracer  # noqa: E402
 
-VARIANTS = ("update", "unroll8", "no_write_back", "fixed_batch", "adam_only")
+VARIANTS = ("update", "unroll8", "no_write_back", "fixed_batch", "adam_only", "flat_update", "flat_fixed_batch")
 
 
-def _learn_step(params, opt, refer, batch, trainer, hp):
-    return vracer.gradient_step(params, opt, refer, batch, hp, trainer.policy, trainer.optimizer,
-                                trainer.config.vracer.log_rho_clip)
-
-
-def make_loop(variant: str, trainer, hp, num_updates: int, batch0):
+def make_loop(variant: str, trainer, hp, num_updates: int, batch0, optimizer):
     b = trainer.config.vracer.batch_size
     cfg_v = trainer.config.vracer
+
+    def learn_step(params, opt, refer, batch):
+        return vracer.gradient_step(params, opt, refer, batch, hp, trainer.policy, optimizer, cfg_v.log_rho_clip)
 
     def body(i, carry):
         params, opt, mem, refer, loss_sum = carry
         key = jax.random.fold_in(jax.random.PRNGKey(7), i)
-        if variant in ("update", "unroll8"):
+        if variant in ("update", "unroll8", "flat_update"):
             params, opt, mem, refer, stats = vracer.update(params, opt, mem, refer, key, hp, trainer.policy,
-                                                           trainer.optimizer, b, cfg_v.log_rho_clip)
+                                                           optimizer, b, cfg_v.log_rho_clip)
             loss = stats["loss"]
         elif variant == "no_write_back":
             batch = replay.sample(mem, key, b)
-            params, opt, loss, _ = _learn_step(params, opt, refer, batch, trainer, hp)
+            params, opt, loss, _ = learn_step(params, opt, refer, batch)
             refer = vracer.next_refer(refer, hp, mem)
-        elif variant == "fixed_batch":
-            params, opt, loss, _ = _learn_step(params, opt, refer, batch0, trainer, hp)
+        elif variant in ("fixed_batch", "flat_fixed_batch"):
+            params, opt, loss, _ = learn_step(params, opt, refer, batch0)
             refer = vracer.next_refer(refer, hp, mem)
         elif variant == "adam_only":
             grads = jax.tree_util.tree_map(lambda p: 1e-3 * p + i.astype(jnp.float32), params)
-            direction, opt = trainer.optimizer.update(grads, opt, params)
+            direction, opt = optimizer.update(grads, opt, params)
             params = jax.tree_util.tree_map(lambda p, d: p - refer.learning_rate * d, params, direction)
             loss = jnp.float32(0)
         return params, opt, mem, refer, loss_sum + loss
@@ -88,13 +89,17 @@ def main(argv=None) -> None:
     mem = state.replay
     batch0 = replay.sample(mem, jax.random.PRNGKey(3), config.vracer.batch_size)
     losses = {}
+    flat = optax.flatten(vracer.make_optimizer(config.vracer))
     for variant in args.variants:
-        loop = make_loop(variant, trainer, hp, args.updates, batch0)
+        optimizer, opt = trainer.optimizer, state.policy_opt
+        if variant.startswith("flat_"):
+            optimizer, opt = flat, flat.init(state.policy_params)  # fresh moments: a speed figure only
+        loop = make_loop(variant, trainer, hp, args.updates, batch0, optimizer)
         start = time.perf_counter()
-        out = jax.block_until_ready(loop(state.policy_params, state.policy_opt, mem, state.refer))
+        out = jax.block_until_ready(loop(state.policy_params, opt, mem, state.refer))
         compile_s = time.perf_counter() - start
         start = time.perf_counter()
-        out = jax.block_until_ready(loop(state.policy_params, state.policy_opt, mem, state.refer))
+        out = jax.block_until_ready(loop(state.policy_params, opt, mem, state.refer))
         wall = time.perf_counter() - start
         losses[variant] = float(out[-1])
         record = {"benchmark": "update_cost", "config": args.config, "variant": variant, "updates": args.updates,
