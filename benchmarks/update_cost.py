@@ -17,6 +17,7 @@ card to compare two versions of the update (session 50: replay fields packed or 
 """
 
 import argparse
+import functools
 import json
 import os
 import sys
@@ -66,7 +67,9 @@ def make_loop(variant: str, trainer, hp, num_updates: int, batch0, optimizer):
 
     unroll = 8 if variant == "unroll8" else 1
 
-    @jax.jit
+    # replay donated: otherwise the loop copies the whole input replay once per call (1.3 GB: a few
+    # ms per update on the CPU for a short loop)
+    @functools.partial(jax.jit, donate_argnums=(2,))
     def loop(params, opt, mem, refer):
         return jax.lax.fori_loop(0, num_updates, body, (params, opt, mem, refer, jnp.float32(0)),
                                  unroll=unroll)
@@ -95,11 +98,13 @@ def main(argv=None) -> None:
         if variant.startswith("flat_"):
             optimizer, opt = flat, flat.init(state.policy_params)  # fresh moments: a speed figure only
         loop = make_loop(variant, trainer, hp, args.updates, batch0, optimizer)
+        copy = jax.block_until_ready(jax.tree_util.tree_map(jnp.copy, mem))
         start = time.perf_counter()
-        out = jax.block_until_ready(loop(state.policy_params, opt, mem, state.refer))
+        out = jax.block_until_ready(loop(state.policy_params, opt, copy, state.refer))
         compile_s = time.perf_counter() - start
+        copy = jax.block_until_ready(jax.tree_util.tree_map(jnp.copy, mem))
         start = time.perf_counter()
-        out = jax.block_until_ready(loop(state.policy_params, opt, mem, state.refer))
+        out = jax.block_until_ready(loop(state.policy_params, opt, copy, state.refer))
         wall = time.perf_counter() - start
         losses[variant] = float(out[-1])
         record = {"benchmark": "update_cost", "config": args.config, "variant": variant, "updates": args.updates,
