@@ -1,8 +1,8 @@
 #!/bin/bash
 # Issue 3: one policy update's time (benchmarks/update_cost.py: `update` and `fixed_batch`, the
 # latter with no replay access) under XLA / JAX settings that change how the small matmuls and
-# their fusions compile. A small replay (the update's cost does not depend on the capacity; filling
-# the default one takes most of a call). Each setting runs only while BUDGET seconds leave room.
+# their fusions compile. A small replay (filling the default one takes most of a call): `fixed_batch`
+# does not depend on it, `update` a little (76.6 against 83.1 us at 262,144 on an H200, session 51). Each setting runs only while BUDGET seconds leave room.
 #   BUDGET=240 bash benchmarks/device/update_flags.sh
 set -u
 nvidia-smi --query-gpu=name --format=csv,noheader
