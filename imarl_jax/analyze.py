@@ -50,11 +50,12 @@ def _grid_text(grid: dict) -> str:
 
 def first_crossing(steps: np.ndarray, values: np.ndarray, threshold: float, window: int = 100) -> float | None:
     """The first episode end step at which the running median of the last `window` episodes (the
-    plotted curve) exceeds `threshold`; None if it never does."""
-    if len(values) == 0:
+    plotted curve) exceeds `threshold`; None if it never does. Only full windows count: the median
+    of a warm-started run's first few episodes is not the milestone (RESULTS session 52)."""
+    if len(values) < window:
         return None
     median = plots.running_band(values, window)[0]
-    above = np.nonzero(median > threshold)[0]
+    above = window - 1 + np.nonzero(median[window - 1:] > threshold)[0]
     return float(steps[above[0]]) if above.size else None
 
 

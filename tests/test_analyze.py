@@ -64,6 +64,11 @@ def test_first_crossing_of_the_running_median():
     assert analyze.first_crossing(steps, values, 0.8) == steps[200]
     assert analyze.first_crossing(steps, values, 0.95) is None
     assert analyze.first_crossing(steps[:0], values[:0], 0.8) is None
+    # A warm-started run whose first episodes are high, then fall: a window of one or a few
+    # episodes is not the milestone, only a full one is.
+    warm = np.concatenate([[0.9, 0.85], np.full(200, 0.6)])
+    assert analyze.first_crossing(steps[:202], warm, 0.8) is None
+    assert analyze.first_crossing(steps[:50], np.full(50, 0.9), 0.8) is None  # fewer than 100 episodes
 
 
 def test_metrics_of_a_resumed_killed_run_count_each_interval_once(tmp_path):
