@@ -12,6 +12,15 @@ one seed, nothing else in it (no environment step, no replay insert), for each v
 - `adam_only`: the Adam step on a gradient made from the parameters (no network);
 - `flat_update`, `flat_fixed_batch`: `update` and `fixed_batch` with Adam over one flat vector of
   all parameters (`optax.flatten`: one fused Adam instead of one per parameter array).
+Candidates for fewer kernels in the gradient step (session 52's HLO: 33), each on `fixed_batch`,
+the same loss and gradient with the parameters held otherwise (`representations` below):
+- `fixed_batch_no_loss`: the loss's sum not used (XLA drops it: what summing it only at log
+  intervals would save);
+- `fixed_batch_flat_params`: the parameters held as one flat vector from step to step (sliced for
+  the layers inside the step), so Adam is one fusion and no concatenation of the moments is needed;
+- `fixed_batch_folded_bias`: each layer's bias stored as one more row of its weight matrix and a
+  constant-one column added to its input, so the weight-gradient gemm also gives the bias gradient;
+- `fixed_batch_flat_folded`: both.
 The differences between variants bound what each part costs. Run it from two checkouts on one
 card to compare two versions of the update (session 50: replay fields packed or not).
 """
@@ -28,21 +37,65 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
+import jax.flatten_util  # noqa: E402
 import optax  # noqa: E402
 
 import iteration_cost  # noqa: E402
 from imarl_jax import config as cfg  # noqa: E402
 from imarl_jax import replay, vracer  # noqa: E402
 
-VARIANTS = ("update", "unroll8", "no_write_back", "fixed_batch", "adam_only", "flat_update", "flat_fixed_batch")
+VARIANTS = ("update", "unroll8", "no_write_back", "fixed_batch", "adam_only", "flat_update", "flat_fixed_batch",
+            "fixed_batch_no_loss", "fixed_batch_flat_params", "fixed_batch_folded_bias", "fixed_batch_flat_folded")
+REPRESENTED = {"fixed_batch_flat_params": (True, False), "fixed_batch_folded_bias": (False, True),
+               "fixed_batch_flat_folded": (True, True)}   # variant: (flat, folded)
 
 
-def make_loop(variant: str, trainer, hp, num_updates: int, batch0, optimizer):
+def _dense_layers(params) -> list[dict]:
+    """The PolicyValue MLP's Dense layers in order (MLP_0/Dense_0, Dense_1, ..., then the head)."""
+    inner = params["params"]
+    if set(inner) != {"MLP_0", "Dense_0"}:
+        raise SystemExit("the folded-bias variants need the plain MLP policy (no encoder, no separate value)")
+    mlp = inner["MLP_0"]
+    return [mlp[f"Dense_{i}"] for i in range(len(mlp))] + [inner["Dense_0"]]
+
+
+def representations(policy: vracer.Policy, params, flat: bool, folded: bool):
+    """(initial parameters, Policy whose apply reads them) holding the policy-value network's
+    parameters flat and/or with folded biases; the function computed is PolicyValue's."""
+    if folded:
+        network = policy.apply.__self__   # the bound flax module: its head's sizes and std transform
+        layers = [jnp.concatenate([d["kernel"], d["bias"][None]], axis=0) for d in _dense_layers(params)]
+
+        def apply(ws, obs):
+            h = obs
+            for i, w in enumerate(ws):
+                h = jnp.concatenate([h, jnp.ones(h.shape[:-1] + (1,), h.dtype)], axis=-1) @ w
+                if i < len(ws) - 1:
+                    h = jax.nn.softplus(h)
+            a = network.act_dim
+            mean = h[..., 1:1 + a] + 0.5 * (network.action_low + network.action_high)
+            x = h[..., 1 + a:]
+            std = network.initial_std * (x + jnp.sqrt(1 + x * x))
+            if network.max_std is not None:
+                std = jnp.minimum(std, network.max_std)
+            return h[..., 0], mean, std
+        params = layers
+    else:
+        apply = policy.apply
+    if flat:
+        params, unravel = jax.flatten_util.ravel_pytree(params)
+        inner_apply = apply
+        apply = lambda q, obs: inner_apply(unravel(q), obs)  # noqa: E731
+    return params, policy.replace(apply=apply)
+
+
+def make_loop(variant: str, trainer, hp, num_updates: int, batch0, optimizer, policy=None):
     b = trainer.config.vracer.batch_size
     cfg_v = trainer.config.vracer
+    policy = policy or trainer.policy
 
     def learn_step(params, opt, refer, batch):
-        return vracer.gradient_step(params, opt, refer, batch, hp, trainer.policy, optimizer, cfg_v.log_rho_clip)
+        return vracer.gradient_step(params, opt, refer, batch, hp, policy, optimizer, cfg_v.log_rho_clip)
 
     def body(i, carry):
         params, opt, mem, refer, loss_sum = carry
@@ -55,9 +108,13 @@ def make_loop(variant: str, trainer, hp, num_updates: int, batch0, optimizer):
             batch = replay.sample(mem, key, b)
             params, opt, loss, _ = learn_step(params, opt, refer, batch)
             refer = vracer.next_refer(refer, hp, mem)
-        elif variant in ("fixed_batch", "flat_fixed_batch"):
+        elif variant in ("fixed_batch", "flat_fixed_batch") or variant in REPRESENTED:
             params, opt, loss, _ = learn_step(params, opt, refer, batch0)
             refer = vracer.next_refer(refer, hp, mem)
+        elif variant == "fixed_batch_no_loss":
+            params, opt, _, _ = learn_step(params, opt, refer, batch0)
+            refer = vracer.next_refer(refer, hp, mem)
+            loss = jnp.float32(0)
         elif variant == "adam_only":
             grads = jax.tree_util.tree_map(lambda p: 1e-3 * p + i.astype(jnp.float32), params)
             direction, opt = optimizer.update(grads, opt, params)
@@ -94,17 +151,20 @@ def main(argv=None) -> None:
     losses = {}
     flat = optax.flatten(vracer.make_optimizer(config.vracer))
     for variant in args.variants:
-        optimizer, opt = trainer.optimizer, state.policy_opt
+        optimizer, opt, params, policy = trainer.optimizer, state.policy_opt, state.policy_params, trainer.policy
         if variant.startswith("flat_"):
             optimizer, opt = flat, flat.init(state.policy_params)  # fresh moments: a speed figure only
-        loop = make_loop(variant, trainer, hp, args.updates, batch0, optimizer)
+        if variant in REPRESENTED:
+            params, policy = representations(trainer.policy, params, *REPRESENTED[variant])
+            opt = optimizer.init(params)                           # fresh moments, as flat_*
+        loop = make_loop(variant, trainer, hp, args.updates, batch0, optimizer, policy)
         copy = jax.block_until_ready(jax.tree_util.tree_map(jnp.copy, mem))
         start = time.perf_counter()
-        out = jax.block_until_ready(loop(state.policy_params, opt, copy, state.refer))
+        out = jax.block_until_ready(loop(params, opt, copy, state.refer))
         compile_s = time.perf_counter() - start
         copy = jax.block_until_ready(jax.tree_util.tree_map(jnp.copy, mem))
         start = time.perf_counter()
-        out = jax.block_until_ready(loop(state.policy_params, opt, copy, state.refer))
+        out = jax.block_until_ready(loop(params, opt, copy, state.refer))
         wall = time.perf_counter() - start
         losses[variant] = float(out[-1])
         record = {"benchmark": "update_cost", "config": args.config, "variant": variant, "updates": args.updates,
