@@ -42,7 +42,7 @@ import optax  # noqa: E402
 
 import iteration_cost  # noqa: E402
 from imarl_jax import config as cfg  # noqa: E402
-from imarl_jax import replay, vracer  # noqa: E402
+from imarl_jax import networks, replay, vracer  # noqa: E402
 
 VARIANTS = ("update", "unroll8", "no_write_back", "fixed_batch", "adam_only", "flat_update", "flat_fixed_batch",
             "fixed_batch_no_loss", "fixed_batch_flat_params", "fixed_batch_folded_bias", "fixed_batch_flat_folded")
@@ -72,12 +72,8 @@ def representations(policy: vracer.Policy, params, flat: bool, folded: bool):
                 h = jnp.concatenate([h, jnp.ones(h.shape[:-1] + (1,), h.dtype)], axis=-1) @ w
                 if i < len(ws) - 1:
                     h = jax.nn.softplus(h)
-            a = network.act_dim
-            mean = h[..., 1:1 + a] + 0.5 * (network.action_low + network.action_high)
-            x = h[..., 1 + a:]
-            std = network.initial_std * (x + jnp.sqrt(1 + x * x))
-            if network.max_std is not None:
-                std = jnp.minimum(std, network.max_std)
+            mean, std = networks.policy_head(h[..., 1:], network.act_dim, network.action_low,
+                                             network.action_high, network.initial_std, network.max_std)
             return h[..., 0], mean, std
         params = layers
     else:

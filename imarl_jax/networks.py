@@ -46,6 +46,18 @@ class NeighbourEncoder(nn.Module):
         return jnp.mean(MLP(self.widths)(per_neighbour), axis=-2)
 
 
+def policy_head(out, act_dim: int, action_low: float, action_high: float, initial_std: float,
+                max_std: float | None = None) -> tuple[jax.Array, jax.Array]:
+    """The last layer's units [..., 2 A] -> (mean [..., A], std [..., A]) of PolicyValue."""
+    mean = out[..., :act_dim] + 0.5 * (action_low + action_high)
+    x = out[..., act_dim:]
+    # 2 sigma0 * 0.5 (x + sqrt(1 + x^2)) is sigma0 at x = 0, positive and ~linear for large x.
+    std = 2 * initial_std * 0.5 * (x + jnp.sqrt(1 + x * x))
+    if max_std is not None:  # a hard cap: past it the gradient moves the mean only
+        std = jnp.minimum(std, max_std)
+    return mean, std
+
+
 class PolicyValue(nn.Module):
     """obs [..., D] -> (value [...], mean [..., A], std [..., A]). With `neighbour_features` F > 0
     the observation first goes through a `NeighbourEncoder` of `encoder_widths`. With `separate_value`
@@ -78,12 +90,8 @@ class PolicyValue(nn.Module):
             value = nn.Dense(1, kernel_init=_scaled_init(self.output_scale), name="value_head")(h_value)[..., 0]
         else:
             value = out[..., 0]
-        mean = out[..., v:v + self.act_dim] + 0.5 * (self.action_low + self.action_high)
-        x = out[..., v + self.act_dim:]
-        # 2 sigma0 * 0.5 (x + sqrt(1 + x^2)) is sigma0 at x = 0, positive and ~linear for large x.
-        std = 2 * self.initial_std * 0.5 * (x + jnp.sqrt(1 + x * x))
-        if self.max_std is not None:  # a hard cap: past it the gradient moves the mean only
-            std = jnp.minimum(std, self.max_std)
+        mean, std = policy_head(out[..., v:], self.act_dim, self.action_low, self.action_high,
+                                self.initial_std, self.max_std)
         return value, mean, std
 
 
