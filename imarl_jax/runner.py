@@ -98,6 +98,21 @@ def _fetch(tree):
     return jax.device_get(tree)
 
 
+def latest_measured(previous: list[dict], rows: list[dict]) -> list[dict]:
+    """Each seed's newest metrics row, where a metric that is missing from it (None: NaN in an
+    interval that finished no episode, such as the short one at the end) keeps its last measured
+    value, so the run's summary reports the latest number the run measured."""
+    latest = []
+    for i, row in enumerate(rows):
+        old = previous[i] if len(previous) == len(rows) else {}
+        new = {k: v for k, v in row.items() if k != "episodes_detail"}
+        for k, v in new.items():
+            if v is None and old.get(k) is not None:
+                new[k] = old[k]
+        latest.append(new)
+    return latest
+
+
 def _non_finite(state: TrainState, rows: list[dict]) -> str | None:
     """What went non-finite, if anything: checked between chunks, before a checkpoint is written."""
     if not _finite(state.policy_params) or not all(np.isfinite(r["loss"]) for r in rows if r["loss"] is not None):
@@ -206,7 +221,7 @@ def run(config: Config, out_dir: str, num_seeds: int = 1, resume: bool = False, 
             done_iterations += n
             env_steps = done_iterations * e
             rows = logger.log(chunk_metrics, wall_time=wall_before + time.time() - start_wall)
-            summary_rows = [{k: v for k, v in r.items() if k != "episodes_detail"} for r in rows]
+            summary_rows = latest_measured(summary_rows, rows)
             bar.update(n * e)
             bar.set_postfix(metrics_lib.postfix(rows))
             bad = _non_finite(state, rows)

@@ -829,7 +829,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     reached = {k: [r.get(k) for r in last] for k in fields if last and k in last[0]}
     state_word = ("finished" if summary["finished"] else
                   f"stopped by {summary['stopped_by'] or 'the time limit'} (continue with --resume {out})")
-    print(f"{state_word}: {summary['env_steps']} environment steps in {summary['wall_time_s']:.0f} s; last interval "
+    print(f"{state_word}: {summary['env_steps']} environment steps in {summary['wall_time_s']:.0f} s; latest "
           + ", ".join(f"{k} {_fmt(v)}" for k, v in reached.items())
           + f"\nfiles: {out}/ (config.yaml, metrics.jsonl, summary.json, export.npz, exports/, checkpoints/)", file=sys.stderr)
     print(json.dumps({"run_dir": out, "env_steps": summary["env_steps"], "finished": summary["finished"],

@@ -471,6 +471,18 @@ def test_nan_stops_with_intact_checkpoint(tmp_path):
     assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree_util.tree_leaves(state.policy_params))
 
 
+def test_summary_keeps_the_last_measured_value_where_the_final_interval_finished_no_episode():
+    # A 5 M-step MuJoCo run ends on an 8,000-step interval with no finished episode: its
+    # episode_return is None (NaN), and the summary used to print "episode_return nan".
+    first = [{"seed": 0, "env_steps": 4992000, "episode_return": 311.5, "loss": 0.1, "episodes_detail": {}},
+             {"seed": 1, "env_steps": 4992000, "episode_return": None, "loss": 0.2}]
+    last = [{"seed": 0, "env_steps": 5000000, "episode_return": None, "loss": 0.3, "episodes_detail": {}},
+            {"seed": 1, "env_steps": 5000000, "episode_return": None, "loss": 0.4}]
+    rows = runner.latest_measured(runner.latest_measured([], first), last)
+    assert rows[0] == {"seed": 0, "env_steps": 5000000, "episode_return": 311.5, "loss": 0.3}
+    assert rows[1] == {"seed": 1, "env_steps": 5000000, "episode_return": None, "loss": 0.4}
+
+
 @pytest.mark.parametrize("args, message", [
     (["--set", "vracer.gama=0.9"], "vracer.gama: unknown key"),
     (["--config", "configs/nope.yaml"], "nope.yaml: config file not found"),
