@@ -21,6 +21,8 @@ the same loss and gradient with the parameters held otherwise (`representations`
 - `fixed_batch_folded_bias`: each layer's bias stored as one more row of its weight matrix and a
   constant-one column added to its input, so the weight-gradient gemm also gives the bias gradient;
 - `fixed_batch_flat_folded`: both.
+`--set networks.folded_bias=true` times every variant with the folded network itself (training's
+`update` included); the two folded variants above fold a plain network's parameters for one run.
 The differences between variants bound what each part costs. Run it from two checkouts on one
 card to compare two versions of the update (session 50: replay fields packed or not).
 """
@@ -39,6 +41,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import jax.flatten_util  # noqa: E402
 import optax  # noqa: E402
+from flax import traverse_util  # noqa: E402
 
 import iteration_cost  # noqa: E402
 from imarl_jax import config as cfg  # noqa: E402
@@ -50,34 +53,19 @@ REPRESENTED = {"fixed_batch_flat_params": (True, False), "fixed_batch_folded_bia
                "fixed_batch_flat_folded": (True, True)}   # variant: (flat, folded)
 
 
-def _dense_layers(params) -> list[dict]:
-    """The PolicyValue MLP's Dense layers in order (MLP_0/Dense_0, Dense_1, ..., then the head)."""
-    inner = params["params"]
-    if set(inner) != {"MLP_0", "Dense_0"}:
-        raise SystemExit("the folded-bias variants need the plain MLP policy (no encoder, no separate value)")
-    mlp = inner["MLP_0"]
-    return [mlp[f"Dense_{i}"] for i in range(len(mlp))] + [inner["Dense_0"]]
-
-
-def representations(policy: vracer.Policy, params, flat: bool, folded: bool):
+def representations(policy: vracer.Policy, params, obs_dim: int, flat: bool, folded: bool):
     """(initial parameters, Policy whose apply reads them) holding the policy-value network's
-    parameters flat and/or with folded biases; the function computed is PolicyValue's."""
+    parameters flat and/or with folded biases (`networks.folded_bias`, the library's FoldedDense);
+    the function computed is the same."""
+    apply = policy.apply
     if folded:
-        network = policy.apply.__self__   # the bound flax module: its head's sizes and std transform
-        layers = [jnp.concatenate([d["kernel"], d["bias"][None]], axis=0) for d in _dense_layers(params)]
-
-        def apply(ws, obs):
-            h = obs
-            for i, w in enumerate(ws):
-                h = jnp.concatenate([h, jnp.ones(h.shape[:-1] + (1,), h.dtype)], axis=-1) @ w
-                if i < len(ws) - 1:
-                    h = jax.nn.softplus(h)
-            mean, std = networks.policy_head(h[..., 1:], network.act_dim, network.action_low,
-                                             network.action_high, network.initial_std, network.max_std)
-            return h[..., 0], mean, std
-        params = layers
-    else:
-        apply = policy.apply
+        network = policy.apply.__self__.clone(folded_bias=True)   # the bound flax module, folded
+        flat_params = traverse_util.flatten_dict(params, sep="/")
+        shapes = {k: v.shape for k, v in traverse_util.flatten_dict(
+            jax.eval_shape(network.init, jax.random.PRNGKey(0), jnp.zeros((1, obs_dim))), sep="/").items()}
+        params = traverse_util.unflatten_dict(
+            {k: jnp.asarray(v) for k, v in networks.fold_biases(flat_params, shapes).items()}, sep="/")
+        apply = network.apply
     if flat:
         params, unravel = jax.flatten_util.ravel_pytree(params)
         inner_apply = apply
@@ -151,7 +139,7 @@ def main(argv=None) -> None:
         if variant.startswith("flat_"):
             optimizer, opt = flat, flat.init(state.policy_params)  # fresh moments: a speed figure only
         if variant in REPRESENTED:
-            params, policy = representations(trainer.policy, params, *REPRESENTED[variant])
+            params, policy = representations(trainer.policy, params, trainer.env.obs_dim, *REPRESENTED[variant])
             opt = optimizer.init(params)                           # fresh moments, as flat_*
         loop = make_loop(variant, trainer, hp, args.updates, batch0, optimizer, policy)
         copy = jax.block_until_ready(jax.tree_util.tree_map(jnp.copy, mem))

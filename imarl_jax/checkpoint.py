@@ -29,6 +29,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 from flax import serialization, traverse_util
 
+from imarl_jax import networks
 from imarl_jax.config import load_config
 
 
@@ -302,6 +303,8 @@ def initial_policy(export: dict, seed_index: int, network, obs_dim: int, run_dir
     params = _seed_of(export, "policy_params", seed_index)
     expected = jax.eval_shape(network.init, jax.random.PRNGKey(0), jax.ShapeDtypeStruct((1, obs_dim), np.float32))
     shapes = lambda tree: {k: tuple(v.shape) for k, v in traverse_util.flatten_dict(tree, sep="/").items()}  # noqa: E731
+    params = traverse_util.unflatten_dict(networks.fold_biases(traverse_util.flatten_dict(params, sep="/"),
+                                                               shapes(expected)), sep="/")  # networks.folded_bias
     if shapes(params) != shapes(expected):
         raise ConfigError(f"reward.init_policy: the policy of {run_dir} has other networks than this config "
                           "(networks.* must match)")

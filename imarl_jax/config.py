@@ -120,6 +120,10 @@ class NetworkConfig:
     separate_value: bool = spec(False, doc="false: SPEC 3's one network for V, mean and std; true (not in SPEC): "
                                            "V from a second network of the same shape, so that the value "
                                            "loss does not move the policy's hidden layers")
+    folded_bias: bool = spec(False, doc="true: each policy-value layer keeps its bias as one more kernel row "
+                                        "(networks.FoldedDense; the same function, fewer kernels per gradient "
+                                        "step: 56 against 65 us on an H100, RESULTS session 53); a warm start "
+                                        "or reward.init_policy from a run without it folds that run's biases")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -7,11 +7,12 @@ the box centre with std ~ sigma0, the initial value is ~0 and the initial reward
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Callable, Mapping, Sequence
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 
 def _scaled_init(scale: float):
@@ -19,13 +20,54 @@ def _scaled_init(scale: float):
     return lambda key, shape, dtype=jnp.float32: scale * base(key, shape, dtype)
 
 
-class MLP(nn.Module):
-    widths: Sequence[int]
+class FoldedDense(nn.Module):
+    """nn.Dense with its bias kept as the last row of the kernel [in + 1, out], applied to [x, 1].
+    The same function, and with the same name the same initial values (the bias row starts at 0).
+    Why: the kernel's gradient gemm then gives the bias gradient too, so a gradient step has no
+    separate bias reduction (the swarm policy's gradient step on an H100: 27 kernels and 56.4 us
+    against 33 and 64.9 us; RESULTS session 53)."""
+    features: int
+    kernel_init: Callable = nn.initializers.lecun_normal()
 
     @nn.compact
     def __call__(self, x):
-        for width in self.widths:
-            x = nn.softplus(nn.Dense(width)(x))
+        def init(key, shape, dtype=jnp.float32):
+            weights = self.kernel_init(key, (shape[0] - 1, shape[1]), dtype)
+            return jnp.concatenate([weights, jnp.zeros((1, shape[1]), dtype)], axis=0)
+        kernel = self.param("kernel", init, (x.shape[-1] + 1, self.features))
+        return jnp.concatenate([x, jnp.ones(x.shape[:-1] + (1,), x.dtype)], axis=-1) @ kernel
+
+
+def dense(features: int, folded_bias: bool, name: str | None = None, **kwargs) -> nn.Module:
+    return FoldedDense(features, name=name, **kwargs) if folded_bias else nn.Dense(features, name=name, **kwargs)
+
+
+def fold_biases(flat: Mapping[str, np.ndarray], target: Mapping[str, tuple]) -> dict[str, np.ndarray]:
+    """A flattened ("a/b/kernel") tree of nn.Dense layers, leading batch axes allowed, with each
+    `X/kernel` [..., in, out] and `X/bias` [..., out] pair folded into one `X/kernel` [..., in + 1,
+    out] where `target` (key -> shape) holds a folded kernel there: parameters or Adam moments of
+    a network without `networks.folded_bias` for one with it (the same function)."""
+    out = dict(flat)
+    for key, value in flat.items():
+        if not key.endswith("/kernel"):
+            continue
+        bias = key[:-len("kernel")] + "bias"
+        want = target.get(key)
+        if (bias in flat and bias not in target and want is not None
+                and tuple(want[-2:]) == (np.shape(value)[-2] + 1, np.shape(value)[-1])):
+            out[key] = np.concatenate([np.asarray(value), np.asarray(flat[bias])[..., None, :]], axis=-2)
+            del out[bias]
+    return out
+
+
+class MLP(nn.Module):
+    widths: Sequence[int]
+    folded_bias: bool = False
+
+    @nn.compact
+    def __call__(self, x):
+        for i, width in enumerate(self.widths):
+            x = nn.softplus(dense(width, self.folded_bias, name=f"Dense_{i}")(x))
         return x
 
 
@@ -38,12 +80,13 @@ class NeighbourEncoder(nn.Module):
     to learn that function once per rank (RESULTS, session 14)."""
     features: int                     # per neighbour (5 on the swarm)
     widths: Sequence[int] = (64, 64)
+    folded_bias: bool = False
 
     @nn.compact
     def __call__(self, obs):
         k = obs.shape[-1] // self.features
         per_neighbour = jnp.swapaxes(obs.reshape(obs.shape[:-1] + (self.features, k)), -1, -2)  # [..., K, F]
-        return jnp.mean(MLP(self.widths)(per_neighbour), axis=-2)
+        return jnp.mean(MLP(self.widths, self.folded_bias)(per_neighbour), axis=-2)
 
 
 def policy_head(out, act_dim: int, action_low: float, action_high: float, initial_std: float,
@@ -63,7 +106,8 @@ class PolicyValue(nn.Module):
     the observation first goes through a `NeighbourEncoder` of `encoder_widths`. With `separate_value`
     (not in SPEC 3) V comes from a second encoder and MLP of the same shapes: the value loss then has
     no gradient on the policy's layers (measured on Walker2d's IRL, RESULTS session 40: it did not
-    stop the policy's fall, which the learned reward causes)."""
+    stop the policy's fall, which the learned reward causes). With `folded_bias` every layer is a
+    `FoldedDense`: the same function, fewer kernels per gradient step."""
     act_dim: int
     action_low: float   # the box whose centre offsets the mean (for the squashed normal: u's, [-1, 1])
     action_high: float
@@ -74,20 +118,23 @@ class PolicyValue(nn.Module):
     neighbour_features: int = 0
     encoder_widths: Sequence[int] = (64, 64)
     separate_value: bool = False
+    folded_bias: bool = False
 
     @nn.compact
     def __call__(self, obs):
+        fold = self.folded_bias
         features = obs
         if self.neighbour_features:
-            features = NeighbourEncoder(self.neighbour_features, self.encoder_widths)(obs)
-        h = MLP(self.widths)(features)
+            features = NeighbourEncoder(self.neighbour_features, self.encoder_widths, fold,
+                                        name="NeighbourEncoder_0")(obs)
+        h = MLP(self.widths, fold, name="MLP_0")(features)
         v = 0 if self.separate_value else 1  # output units for V in the shared head
-        out = nn.Dense(v + 2 * self.act_dim, kernel_init=_scaled_init(self.output_scale))(h)
+        out = dense(v + 2 * self.act_dim, fold, name="Dense_0", kernel_init=_scaled_init(self.output_scale))(h)
         if self.separate_value:
             if self.neighbour_features:
-                obs = NeighbourEncoder(self.neighbour_features, self.encoder_widths, name="value_encoder")(obs)
-            h_value = MLP(self.widths, name="value_mlp")(obs)
-            value = nn.Dense(1, kernel_init=_scaled_init(self.output_scale), name="value_head")(h_value)[..., 0]
+                obs = NeighbourEncoder(self.neighbour_features, self.encoder_widths, fold, name="value_encoder")(obs)
+            h_value = MLP(self.widths, fold, name="value_mlp")(obs)
+            value = dense(1, fold, name="value_head", kernel_init=_scaled_init(self.output_scale))(h_value)[..., 0]
         else:
             value = out[..., 0]
         mean, std = policy_head(out[..., v:], self.act_dim, self.action_low, self.action_high,

@@ -685,7 +685,7 @@ def make_train(config: Config, load_data: bool = True) -> Trainer:
         output_scale=config.networks.output_scale,
         neighbour_features=env.neighbour_features if encodes_neighbours else 0,
         encoder_widths=(config.networks.encoder_width,) * config.networks.encoder_depth,
-        separate_value=config.networks.separate_value)
+        separate_value=config.networks.separate_value, folded_bias=config.networks.folded_bias)
     policy = vracer.Policy(apply=network.apply, kind=v.distribution, low=env.action_low, high=env.action_high,
                            penalises_mean=v.mean_penalty > 0)
     updates = max(1, int(round(config.train.updates_per_step * config.train.num_envs)))

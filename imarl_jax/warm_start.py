@@ -35,7 +35,7 @@ import numpy as np
 from flax import serialization, traverse_util
 
 from envs.schema import ConfigError
-from imarl_jax import checkpoint
+from imarl_jax import checkpoint, networks
 from imarl_jax.config import Config, load_config
 
 
@@ -119,6 +119,7 @@ def _restore(target, source, what: str, run: str, absorbing_input: bool = False)
                 return np.pad(np.asarray(value), [(0, 0)] * (len(have) - 2) + [(0, 1), (0, 0)])
             return value
         flat_s = {k: extend(k, v) for k, v in flat_s.items()}
+    flat_s = networks.fold_biases(flat_s, {k: np.shape(v) for k, v in flat_t.items()})  # networks.folded_bias
     if shapes(flat_t) != shapes(flat_s):
         raise ConfigError(f"warm_start.from: the {what} of {run} do not fit this config (networks.* and the "
                           "environment must match the source run's)")

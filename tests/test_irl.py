@@ -596,6 +596,27 @@ def test_selection_scores_every_policy_under_every_seed_reward_and_picks_per_rew
     assert stop.value.code == 2 and "nowhere: not a run directory" in capsys.readouterr().err
 
 
+def test_warm_start_folds_the_biases_into_a_folded_bias_policy(irl_run, tmp_path):
+    """networks.folded_bias from a run without it: the same policy and value on every observation,
+    Adam's moments folded the same way (the restore checks every shape)."""
+    from imarl_jax import warm_start
+    source_config, run_dir, _ = irl_run
+    overrides = [*TINY_IRL, f"gcl.demos={source_config.gcl.demos}", "train.seed=1", f"warm_start.from={run_dir}",
+                 "warm_start.step=120", "train.total_steps=200", "networks.folded_bias=true"]
+    trainer = train.make_train(warm_start.resolve(cfg.from_dict(cfg.apply_overrides({}, overrides))))
+    start = warm_start.apply(trainer, train.init_states(trainer, [1]), [1], echo=lambda *a: None)
+    source = jax.tree_util.tree_map(lambda x: np.asarray(x)[1], checkpoint.load_export(run_dir, 120)["policy_params"])
+    obs = jax.random.normal(jax.random.PRNGKey(3), (5, trainer.env.obs_dim))
+    folded = jax.tree_util.tree_map(lambda x: x[0], start.policy_params)
+    for a, b in zip(train.make_train(source_config).policy.apply(source, obs), trainer.policy.apply(folded, obs)):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+    assert folded["params"]["Dense_0"]["kernel"].shape[0] == source["params"]["Dense_0"]["kernel"].shape[0] + 1
+    out = str(tmp_path / "folded")
+    runner.run(trainer.config, out, num_seeds=1, progress=False, echo=lambda *a: None)   # and it trains
+    rows = [json.loads(line) for line in open(os.path.join(out, "metrics.jsonl"))]
+    assert rows[-1]["env_steps"] == 200 and np.isfinite(rows[-1]["loss"])
+
+
 def test_warm_start_goes_on_from_a_light_export_and_refills_replay_first(irl_run, tmp_path):
     """warm_start.from / .step: seed 1 of the IRL run goes on from its export at step 120 (parameters,
     Adam moments, scaling, ReF-ER state, counters restored; no replay), takes no policy update until

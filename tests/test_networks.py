@@ -147,3 +147,37 @@ def test_separate_value_keeps_the_value_loss_off_the_policy_layers(encoder):
     shared_value_grads = grads(shared.network, shared_params, "value")
     hidden = [k for k in shared_value_grads if k.startswith("MLP_0/")]
     assert hidden and all(float(jnp.max(jnp.abs(shared_value_grads[k]))) > 0 for k in hidden)
+
+
+def test_folded_dense_against_float64():
+    rng = np.random.default_rng(0)
+    x, w, b = rng.normal(size=(4, 3, 6)), rng.normal(size=(6, 5)), rng.normal(size=5)
+    kernel = np.concatenate([w, b[None]], axis=0).astype(np.float32)
+    out = networks.FoldedDense(5).apply({"params": {"kernel": kernel}}, x.astype(np.float32))
+    np.testing.assert_allclose(np.asarray(out, np.float64), x @ w + b, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("kw", [{}, {"neighbour_features": 5}, {"neighbour_features": 5, "separate_value": True}])
+def test_folded_bias_is_the_same_network_with_the_same_start_and_gradient(kw):
+    """networks.folded_bias: the same initial values (bias row 0) and, with any parameters folded
+    by `fold_biases` (a warm start from a run without it), the same outputs and gradients."""
+    obs = jax.random.normal(jax.random.PRNGKey(1), (7, 35))
+    make = lambda fold: networks.PolicyValue(act_dim=2, action_low=-1.0, action_high=1.0, initial_std=0.3,  # noqa: E731
+                                             folded_bias=fold, **kw)
+    plain, folded = make(False), make(True)
+    flat = lambda tree: traverse_util.flatten_dict(tree, sep="/")  # noqa: E731
+    shapes = {k: v.shape for k, v in flat(folded.init(jax.random.PRNGKey(0), obs)).items()}
+    fold = lambda tree: traverse_util.unflatten_dict(networks.fold_biases(flat(tree), shapes), sep="/")  # noqa: E731
+    start = fold(plain.init(jax.random.PRNGKey(0), obs))
+    for key, value in flat(folded.init(jax.random.PRNGKey(0), obs)).items():
+        np.testing.assert_array_equal(flat(start)[key], value)
+    leaves, treedef = jax.tree_util.tree_flatten(plain.init(jax.random.PRNGKey(0), obs))
+    keys = jax.random.split(jax.random.PRNGKey(2), len(leaves))
+    params = treedef.unflatten([0.3 * jax.random.normal(k, x.shape) for k, x in zip(keys, leaves)])
+    for a, b in zip(plain.apply(params, obs), folded.apply(fold(params), obs)):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+    loss = lambda net: lambda p: sum(jnp.sum(jnp.sin(y)) for y in net.apply(p, obs))  # noqa: E731
+    want = fold(jax.grad(loss(plain))(params))
+    got = jax.grad(loss(folded))(fold(params))
+    for key, value in flat(want).items():
+        np.testing.assert_allclose(flat(got)[key], value, rtol=1e-4, atol=1e-5)  # float32 sums in another order
