@@ -4,7 +4,7 @@
 # their fusions compile. A small replay (filling the default one takes most of a call): `fixed_batch`
 # does not depend on it, `update` a little (76.6 against 83.1 us at 262,144 on an H200, session 51). Each setting runs only while BUDGET seconds leave room.
 #   BUDGET=240 bash benchmarks/device/update_flags.sh
-#   ONLY="default no_split_k" BUDGET=150 bash benchmarks/device/update_flags.sh   # a subset, in this order
+#   ONLY="default autotune0" BUDGET=150 bash benchmarks/device/update_flags.sh   # a subset, in this order
 set -u
 nvidia-smi --query-gpu=name --format=csv,noheader
 T0=$(date +%s); B=${BUDGET:-240}
@@ -19,8 +19,7 @@ one() {  # name, then env assignments
   echo "t=$(( $(date +%s) - T0 ))"
 }
 one default XLA_FLAGS=
-# The weight-gradient gemms are split-K (32 chunks of 100 rows) plus a reduce kernel each (session 52's HLO)
-one no_split_k XLA_FLAGS=--xla_gpu_enable_split_k_autotuning=false
+# (split-K off, --xla_gpu_enable_split_k_autotuning=false, is not a flag of jax 0.11.2's XLA: session 53)
 one tf32_everywhere XLA_FLAGS= JAX_DEFAULT_MATMUL_PRECISION=tensorfloat32
 one no_triton_gemm XLA_FLAGS=--xla_gpu_enable_triton_gemm=false
 one command_buffers XLA_FLAGS=--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL
