@@ -21,8 +21,9 @@ the same loss and gradient with the parameters held otherwise (`representations`
 - `fixed_batch_folded_bias`: each layer's bias stored as one more row of its weight matrix and a
   constant-one column added to its input, so the weight-gradient gemm also gives the bias gradient;
 - `fixed_batch_flat_folded`: both.
-`--set networks.folded_bias=true` times every variant with the folded network itself (training's
-`update` included); the two folded variants above fold a plain network's parameters for one run.
+The network is the config's: folded by default since session 54 (`--set networks.folded_bias=false`
+times every variant, training's `update` included, with the plain one, as in sessions 50-53); the
+two folded variants above fold a plain network's parameters, and leave a folded one as it is.
 The differences between variants bound what each part costs. Run it from two checkouts on one
 card to compare two versions of the update (session 50: replay fields packed or not).
 """

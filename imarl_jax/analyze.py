@@ -25,7 +25,7 @@ import numpy as np
 import yaml
 
 from imarl_jax import evaluate, metrics as metrics_lib, plots
-from imarl_jax.config import cli_main, load_config, to_plain
+from imarl_jax.config import cli_main, load_run_config, to_plain
 
 SENSITIVITY_TIMES = (1, 10, 500)
 REWARD_TIME = 500
@@ -134,7 +134,7 @@ def checkpoint_evaluations(path: str, seed: int, point: int | None = None
 def analyze(run_dir: str, seed: int = 0, out: str | None = None, episodes: int = 2, animation: bool = True) -> dict:
     out = out or os.path.join(run_dir, "report")
     os.makedirs(out, exist_ok=True)
-    config = load_config(os.path.join(run_dir, "config.yaml"))
+    config = load_run_config(run_dir)
     rows = metrics_lib.read(run_dir)
     trainer, params, scaler, seeds, export = evaluate.load_policy(run_dir, seed)
     env = trainer.env

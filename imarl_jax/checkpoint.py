@@ -30,7 +30,7 @@ import orbax.checkpoint as ocp
 from flax import serialization, traverse_util
 
 from imarl_jax import networks
-from imarl_jax.config import load_config
+from imarl_jax.config import load_run_config
 
 
 def _dir(run_dir: str) -> str:
@@ -80,7 +80,7 @@ def restore(run_dir: str, step: int | None = None, trainer=None):
     from envs.schema import ConfigError
     from imarl_jax import train
 
-    config = load_config(os.path.join(run_dir, "config.yaml"))
+    config = load_run_config(run_dir)
     with open(os.path.join(run_dir, "seeds.json")) as f:
         seeds = json.load(f)
     step = latest_step(run_dir) if step is None else step
@@ -267,7 +267,7 @@ def load_source(run_dir: str, seed_index: int = 0, step: int | None = None, env=
     config_path = os.path.join(run_dir, "config.yaml")
     if not os.path.exists(config_path):
         raise ConfigError(f"reward.from: {run_dir} is not a run directory (no config.yaml)")
-    source = load_config(config_path)
+    source = load_run_config(config_path)
     if not source.gcl.enabled:
         raise ConfigError(f"reward.from: {run_dir} did not learn a reward (gcl.enabled is false)")
     export = load_export(run_dir, step)

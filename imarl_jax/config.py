@@ -120,10 +120,12 @@ class NetworkConfig:
     separate_value: bool = spec(False, doc="false: SPEC 3's one network for V, mean and std; true (not in SPEC): "
                                            "V from a second network of the same shape, so that the value "
                                            "loss does not move the policy's hidden layers")
-    folded_bias: bool = spec(False, doc="true: each policy-value layer keeps its bias as one more kernel row "
-                                        "(networks.FoldedDense; the same function, fewer kernels per gradient "
-                                        "step: 56 against 65 us on an H100, RESULTS session 53); a warm start "
-                                        "or reward.init_policy from a run without it folds that run's biases")
+    folded_bias: bool = spec(True, doc="true: each policy-value layer keeps its bias as one more kernel row "
+                                       "(networks.FoldedDense; the same function, fewer kernels per gradient "
+                                       "step: 57 against 65 us, 17% more updates/s at 32 environments on an "
+                                       "H200, RESULTS session 54); a warm start or reward.init_policy from a "
+                                       "run without it folds that run's biases. A run saved before it was the "
+                                       "default (no key in its config.yaml) reads as false")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -361,6 +363,28 @@ def read_yaml(path: str) -> dict[str, Any]:
 def load_config(path: str | None = None, overrides: Sequence[str] = ()) -> Config:
     data = read_yaml(path or DEFAULT_CONFIG)
     return from_dict(apply_overrides(data, overrides))
+
+
+# Defaults that changed. A run directory's config.yaml saved before a change lacks the key and meant the
+# old value (its parameters have that shape), so only run directories (load_run_config) read these.
+CHANGED_DEFAULTS: dict[tuple[str, str], Any] = {("networks", "folded_bias"): False}  # true since session 54
+
+
+def with_saved_defaults(data: Mapping[str, Any]) -> dict[str, Any]:
+    """`data` of a saved run config with every changed default it lacks set to the value it then had."""
+    data = dict(data)
+    for (section, key), old in CHANGED_DEFAULTS.items():
+        values = data.get(section) or {}
+        if isinstance(values, Mapping) and key not in values:
+            data[section] = {**values, key: old}
+    return data
+
+
+def load_run_config(path: str, overrides: Sequence[str] = ()) -> Config:
+    """The config a run directory was trained with: `path` is the directory or its config file."""
+    if os.path.isdir(path):
+        path = os.path.join(path, "config.yaml")
+    return from_dict(apply_overrides(with_saved_defaults(read_yaml(path)), overrides))
 
 
 def save_config(config: Config, path: str) -> None:

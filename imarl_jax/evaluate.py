@@ -165,12 +165,12 @@ def load_policies(run_dir: str, seed_indices: Sequence[int], step: int | None = 
     order of `seed_indices`."""
     from envs.schema import ConfigError
     from imarl_jax import checkpoint, train
-    from imarl_jax.config import load_config
+    from imarl_jax.config import load_run_config
 
     for item in env_overrides:
         if not item.startswith("env."):
             raise ConfigError(f"--set {item}: evaluate only changes the environment (env.KEY=VALUE)")
-    config = load_config(os.path.join(run_dir, "config.yaml"), env_overrides)
+    config = load_run_config(run_dir, env_overrides)
     export = checkpoint.load_export(run_dir, step)
     seeds = export["meta"]["seeds"]
     for i in seed_indices:

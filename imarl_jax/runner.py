@@ -261,12 +261,12 @@ def run_sweep(config_path: str | None, overrides: Sequence[str], sweeps: Sequenc
     """A grid (the config file's `sweep:` section and `sweeps`, "section.key=v1,v2,..."): each group
     of the grid is one program, run (or resumed from `resume`) in its own sub-directory."""
     from imarl_jax import sweep
-    from imarl_jax.config import DEFAULT_CONFIG, read_yaml
+    from imarl_jax.config import DEFAULT_CONFIG, read_yaml, with_saved_defaults
     if resume:
         out = resume
         with open(os.path.join(out, "sweep.json")) as f:
             saved = json.load(f)
-        data = apply_overrides(read_yaml(os.path.join(out, "base_config.yaml")), overrides)
+        data = apply_overrides(with_saved_defaults(read_yaml(os.path.join(out, "base_config.yaml"))), overrides)
         grid = saved["grid"]
         num_seeds = saved.get("seeds", num_seeds)  # a group stopped before it started needs them too
     else:

@@ -42,7 +42,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from imarl_jax.config import ConfigError, cli_main, load_config
+from imarl_jax.config import ConfigError, cli_main, load_run_config
 
 
 def reward_fingerprint(model) -> str:
@@ -114,7 +114,7 @@ def candidate_episodes(spec: str, episodes: int, key: int, programs: dict | None
     from imarl_jax import evaluate
 
     run, step = parse_run(spec)
-    config = load_config(os.path.join(run, "config.yaml"))
+    config = load_run_config(run)
     indices = list(range(evaluate.seed_count(run, step)))
     trainer, params, scaler, seeds, export = evaluate.load_policies(run, indices, step=step)
     reward, per_seed = evaluate.learned_reward_of(run, trainer, export, indices)

@@ -38,7 +38,7 @@ import numpy as np
 from flax import struct
 
 from imarl_jax import bc, distributions, gcl, networks, replay, vracer
-from imarl_jax.config import DEFAULT_CONFIG, Config, cli_main, load_config
+from imarl_jax.config import DEFAULT_CONFIG, Config, cli_main, load_config, load_run_config
 
 
 @struct.dataclass
@@ -812,7 +812,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     if args.time_limit is not None and args.time_limit <= 0:
         raise ConfigError(f"--time-limit: {args.time_limit} is out of range; must be > 0")
     if args.resume:
-        config = load_config(os.path.join(args.resume, "config.yaml"), args.set)
+        config = load_run_config(args.resume, args.set)
         out = args.resume
     else:
         config = load_config(args.config, args.set)

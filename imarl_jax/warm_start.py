@@ -36,7 +36,7 @@ from flax import serialization, traverse_util
 
 from envs.schema import ConfigError
 from imarl_jax import checkpoint, networks
-from imarl_jax.config import Config, load_config
+from imarl_jax.config import Config, load_run_config
 
 
 def resolve(config: Config, grid: list[dict] | None = None) -> Config:
@@ -163,7 +163,7 @@ def apply(trainer, states, seeds: list[int], echo=print, points: int = 1):
         if "reward_params" not in export:
             raise ConfigError(f"warm_start.from: {w.from_run} learned no reward (gcl.enabled: false there); "
                               "warm-start an IRL run from an IRL run")
-        source_config = load_config(os.path.join(w.from_run, "config.yaml"))
+        source_config = load_run_config(w.from_run)
         extend = trainer.config.gcl.absorbing and not source_config.gcl.absorbing
         if extend:
             echo(f"warm_start: {run} has no absorbing state (gcl.absorbing); its reward is extended with a zero "

@@ -19,7 +19,9 @@ TINY_IRL = ["env.num_fish=4", "env.num_neighbours=2", "env.episode_length=10", "
             "replay.capacity=80", "replay.start_size=40", "replay.refresh_every=5", "vracer.batch_size=4",
             "networks.policy_width=8", "networks.reward_width=16", "gcl.enabled=true", "gcl.demo_episodes=6",
             "gcl.demo_min_rotation=0.0", "gcl.reward_every=2", "gcl.learning_rate=0.01", "gcl.background_size=12",
-            "gcl.demo_batch=4", "gcl.background_batch=4", "gcl.weight_temperature=10"]
+            "gcl.demo_batch=4", "gcl.background_batch=4", "gcl.weight_temperature=10",
+            "networks.folded_bias=false"]  # the plain network, as every run saved before session 54 (the
+# forward-RL tests run the default folded one); the fold and the old runs' config are tested below
 
 
 @pytest.fixture(scope="module")
@@ -615,6 +617,25 @@ def test_warm_start_folds_the_biases_into_a_folded_bias_policy(irl_run, tmp_path
     runner.run(trainer.config, out, num_seeds=1, progress=False, echo=lambda *a: None)   # and it trains
     rows = [json.loads(line) for line in open(os.path.join(out, "metrics.jsonl"))]
     assert rows[-1]["env_steps"] == 200 and np.isfinite(rows[-1]["loss"])
+
+
+def test_a_run_saved_before_folded_bias_was_the_default_restores_as_it_was_trained(irl_run, tmp_path):
+    """A config.yaml without `networks.folded_bias` (saved before session 54) reads as false in a run
+    directory, where the parameters have the plain shapes, and as the new default true elsewhere."""
+    _, run_dir, _ = irl_run
+    old = tmp_path / "old"
+    shutil.copytree(run_dir, old, ignore=shutil.ignore_patterns("checkpoints"))
+    text = (old / "config.yaml").read_text()
+    assert "  folded_bias: false\n" in text
+    (old / "config.yaml").write_text(text.replace("  folded_bias: false\n", ""))
+    assert cfg.load_config(str(old / "config.yaml")).networks.folded_bias
+    assert not cfg.load_run_config(str(old)).networks.folded_bias
+    assert not cfg.load_run_config(str(old / "config.yaml"), ["env.num_fish=4"]).networks.folded_bias
+    assert cfg.load_run_config(str(old), ["networks.folded_bias=true"]).networks.folded_bias
+    (trainer, params, *_), (same_trainer, same_params, *_) = (evaluate.load_policy(d, 1) for d in (str(old), run_dir))
+    obs = jnp.zeros((3, trainer.env.obs_dim))
+    for a, b in zip(trainer.policy.apply(params, obs), same_trainer.policy.apply(same_params, obs)):
+        np.testing.assert_array_equal(a, b)
 
 
 def test_warm_start_goes_on_from_a_light_export_and_refills_replay_first(irl_run, tmp_path):

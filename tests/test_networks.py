@@ -37,7 +37,7 @@ def test_the_policy_config_switch_builds_the_encoder_into_the_policy():
     assert isinstance(env, swarm.SwarmEnv) and trainer.network.neighbour_features == env.neighbour_features == 5
     obs = jnp.zeros((env.num_agents, env.obs_dim))
     params = trainer.network.init(jax.random.PRNGKey(0), obs)
-    assert params["params"]["NeighbourEncoder_0"]["MLP_0"]["Dense_0"]["kernel"].shape == (5, 16)
+    assert params["params"]["NeighbourEncoder_0"]["MLP_0"]["Dense_0"]["kernel"].shape == (5 + 1, 16)  # the bias row (networks.folded_bias)
     value, mean, std = trainer.network.apply(params, obs)
     assert value.shape == (6,) and mean.shape == std.shape == (6, 2)
     plain = train.make_train(cfg.from_dict({"env": {"name": "swarm", "num_fish": 6, "num_neighbours": 3}}), load_data=False)
