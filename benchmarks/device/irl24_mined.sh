@@ -7,11 +7,13 @@
 #
 #   SOURCE=runs/s52 SEEDS="2 3" WARM_STEP=3050000 bash benchmarks/device/irl24_mined.sh [TIME_LIMIT_S] [train arguments ...]
 #   bash benchmarks/device/detached.sh watch runs/irl24mined 540
+#   RUN=runs/irl24freeze SOURCE=runs/s52 WARM_STEP=4400000 bash benchmarks/device/irl24_mined.sh 300 \
+#       --set warm_start.from=runs/s54 --set gcl.freeze_after=4400000   # on from session 54's 4.4 M (a later --set wins)
 #
 # SOURCE is a copy of a light run directory (config.yaml, seeds.json, export.npz, exports/).
 set -euo pipefail
 limit=${1:-1000}; shift || true
-source_run=${SOURCE:-runs/s52}; seeds=${SEEDS:-2 3}; episodes=${EPISODES:-5}; warm_step=${WARM_STEP:-3050000}
+run=${RUN:-runs/irl24mined}; source_run=${SOURCE:-runs/s52}; seeds=${SEEDS:-2 3}; episodes=${EPISODES:-5}; warm_step=${WARM_STEP:-3050000}
 E="--set env.num_neighbours=24"
 school=data/swarm_school_24_neighbours.npz; merged=data/swarm_school_mined_24_neighbours.npz
 t0=$(date +%s)
@@ -27,7 +29,7 @@ python -m imarl_jax.demos merge "$school" "${mined[@]}" --out "$merged"
 python -m imarl_jax.demos summary "$school" "${mined[@]}" --from-step 500 || true
 echo "negatives ready in $(( $(date +%s) - t0 )) s"
 XLA_FLAGS=${XLA_FLAGS:---xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL} \
-  bash benchmarks/device/detached.sh start runs/irl24mined --config configs/swarm_irl_24_neighbours.yaml --seeds 4 \
+  bash benchmarks/device/detached.sh start "$run" --config configs/swarm_irl_24_neighbours.yaml --seeds 4 \
     --set gcl.negatives="$merged" --set gcl.learning_rate=0.001 --set train.checkpoint_every=1000000 \
     --set train.keep_checkpoints=1 --set warm_start.from="$source_run" --set warm_start.step="$warm_step" \
     --time-limit "$limit" "$@"
