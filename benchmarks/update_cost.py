@@ -5,7 +5,8 @@
 
 Fills replay past a small start size, then times a compiled loop of `--updates` policy updates of
 one seed, nothing else in it (no environment step, no replay insert), for each variant:
-- `update`: `vracer.update` as training runs it;
+- `update`: `vracer.update` with its loss summed (training's last update of each iteration);
+- `update_no_loss`: `vracer.update` without (training's other updates; session 55);
 - `unroll8`: the same loop unrolled 8 updates per trip (what a loop trip costs on a GPU);
 - `no_write_back`: sample, loss, gradient and Adam, no write-back to replay;
 - `fixed_batch`: loss, gradient and Adam on one batch sampled before the loop (no replay access);
@@ -48,7 +49,7 @@ import iteration_cost  # noqa: E402
 from imarl_jax import config as cfg  # noqa: E402
 from imarl_jax import networks, replay, vracer  # noqa: E402
 
-VARIANTS = ("update", "unroll8", "no_write_back", "fixed_batch", "adam_only", "flat_update", "flat_fixed_batch",
+VARIANTS = ("update", "update_no_loss", "unroll8", "no_write_back", "fixed_batch", "adam_only", "flat_update", "flat_fixed_batch",
             "fixed_batch_no_loss", "fixed_batch_flat_params", "fixed_batch_folded_bias", "fixed_batch_flat_folded")
 REPRESENTED = {"fixed_batch_flat_params": (True, False), "fixed_batch_folded_bias": (False, True),
                "fixed_batch_flat_folded": (True, True)}   # variant: (flat, folded)
@@ -85,10 +86,11 @@ def make_loop(variant: str, trainer, hp, num_updates: int, batch0, optimizer, po
     def body(i, carry):
         params, opt, mem, refer, loss_sum = carry
         key = jax.random.fold_in(jax.random.PRNGKey(7), i)
-        if variant in ("update", "unroll8", "flat_update"):
-            params, opt, mem, refer, stats = vracer.update(params, opt, mem, refer, key, hp, trainer.policy,
-                                                           optimizer, b, cfg_v.log_rho_clip)
-            loss = stats["loss"]
+        if variant in ("update", "unroll8", "flat_update", "update_no_loss"):
+            with_loss = variant != "update_no_loss"
+            params, opt, mem, refer, loss = vracer.update(params, opt, mem, refer, replay.draw(mem, key, b), hp,
+                                                          trainer.policy, optimizer, cfg_v.log_rho_clip, with_loss)
+            loss = jnp.float32(0) if loss is None else loss
         elif variant == "no_write_back":
             batch = replay.sample(mem, key, b)
             params, opt, loss, _ = learn_step(params, opt, refer, batch)

@@ -25,6 +25,7 @@ the truncated row by `final_slot`.
 
 from __future__ import annotations
 
+import functools
 from typing import Callable
 
 import jax
@@ -137,6 +138,7 @@ class Batch:
     next_vtbc: jax.Array  # [B, N] V-tbc of s_{t+1} (0 if terminal, V(s_final) if truncated)
     bootstrap_own: jax.Array  # [B] bool: newest row of a running episode: use V(s_t) for s_{t+1}
     visits: jax.Array | None = None  # [B, N, 5 + 2A] the entries' `visits` as sampled (for the write-back)
+    unique: jax.Array | None = None  # [B] bool: the last sample with its (row, env) (`draw`)
 
 
 def init(capacity: int, num_envs: int, num_agents: int, obs_dim: int, act_dim: int,
@@ -212,19 +214,44 @@ def _next_vtbc(mem: ReplayMemory, rows: jax.Array, envs: jax.Array) -> tuple[jax
     return jnp.where(terminated[..., None], 0.0, value), own
 
 
-def sample(mem: ReplayMemory, key: jax.Array, batch_size: int) -> Batch:
+@struct.dataclass
+class Draw:
+    """Which entries minibatches take: rows, envs and `unique` (the last sample with its (row, env)
+    in its minibatch), each [B], or [U, B] for U minibatches drawn at once."""
+    rows: jax.Array
+    envs: jax.Array
+    unique: jax.Array
+
+
+def draw(mem: ReplayMemory, key: jax.Array, batch_size: int, num_batches: int | None = None) -> Draw:
     """Uniform over stored (time step, environment) pairs, every agent of each ("tuple" sampling).
     randint's upper bound is exclusive, so the last row and the last environment are reachable.
-    One draw of a flat pair index (not a row and an environment apart): one random stream, so
-    fewer kernels per update on a GPU."""
-    pair = jax.random.randint(key, (batch_size,), 0, jnp.maximum(mem.size, 1) * mem.num_envs)
+    One draw of a flat pair index (not a row and an environment apart), and with `num_batches` the
+    indices of all the updates of an iteration in one draw (replay's size does not change between
+    them): on a GPU each random stream and each duplicate check is a kernel, once per iteration
+    instead of once per update."""
+    shape = (batch_size,) if num_batches is None else (num_batches, batch_size)
+    pair = jax.random.randint(key, shape, 0, jnp.maximum(mem.size, 1) * mem.num_envs)
     rows, envs = pair // mem.num_envs, pair % mem.num_envs
+    last = functools.partial(_last_occurrence, num_envs=mem.num_envs)
+    unique = last(rows, envs) if num_batches is None else jax.vmap(last)(rows, envs)
+    return Draw(rows=rows, envs=envs, unique=unique)
+
+
+def gather(mem: ReplayMemory, index: Draw) -> Batch:
+    """The minibatch at `index` (one minibatch: [B] fields)."""
+    rows, envs = index.rows, index.envs
     next_vtbc, bootstrap_own = _next_vtbc(mem, rows, envs)
     x, visits = mem.steps[rows, envs], mem.visits[rows, envs]  # one gather per packed array
     d, a = mem.obs_dim, mem.act_dim
     return Batch(rows=rows, envs=envs, obs=x[..., :d], action=x[..., d:d + a], mu_mean=x[..., d + a:d + 2 * a],
                  mu_std=x[..., d + 2 * a:], reward=visits[..., REWARD], next_vtbc=next_vtbc,
-                 bootstrap_own=bootstrap_own, visits=visits)
+                 bootstrap_own=bootstrap_own, visits=visits, unique=index.unique)
+
+
+def sample(mem: ReplayMemory, key: jax.Array, batch_size: int) -> Batch:
+    """One minibatch of B entries (`draw`, then `gather`)."""
+    return gather(mem, draw(mem, key, batch_size))
 
 
 def _last_occurrence(rows: jax.Array, envs: jax.Array, num_envs: int) -> jax.Array:
@@ -238,7 +265,7 @@ def _last_occurrence(rows: jax.Array, envs: jax.Array, num_envs: int) -> jax.Arr
 def write_back(mem: ReplayMemory, batch: Batch, value, vtbc, rho, far, pi_mean, pi_std) -> ReplayMemory:
     """Store what the update learned about the sampled entries (one scatter of their `visits`);
     keep the far count incremental."""
-    unique = _last_occurrence(batch.rows, batch.envs, mem.num_envs)
+    unique = _last_occurrence(batch.rows, batch.envs, mem.num_envs) if batch.unique is None else batch.unique
     rows = jnp.where(unique, batch.rows, mem.rows)  # out of bounds: dropped
     old = mem.visits[batch.rows, batch.envs] if batch.visits is None else batch.visits
     far = far.astype(jnp.float32)

@@ -584,20 +584,24 @@ class Trainer:
         hp = hp.vracer
 
         n = self.updates_per_iteration
-        keys = jax.random.split(key, n)  # one hash for all n updates, not one per update
+        # The minibatches of all n updates in one draw (replay's size is fixed until the next insert).
+        draws = replay.draw(state.replay, key, cfg.vracer.batch_size, n)
 
-        def one_update(i, carry):
-            params, opt, mem, refer, loss = carry
-            params, opt, mem, refer, stats = vracer.update(
-                params, opt, mem, refer, keys[i], hp, self.policy, self.optimizer,
-                cfg.vracer.batch_size, cfg.vracer.log_rho_clip)
-            return params, opt, mem, refer, loss + stats["loss"]
+        def one_update(i, carry, with_loss=False):
+            params, opt, mem, refer = carry
+            index = jax.tree_util.tree_map(lambda x: x[i], draws)
+            params, opt, mem, refer, loss = vracer.update(params, opt, mem, refer, index, hp, self.policy,
+                                                          self.optimizer, cfg.vracer.log_rho_clip, with_loss)
+            return (params, opt, mem, refer), loss
 
-        carry = (state.policy_params, state.policy_opt, state.replay, state.refer, jnp.float32(0))
+        carry = (state.policy_params, state.policy_opt, state.replay, state.refer)
         # Unrolled up to 8 updates per trip: a loop on a GPU waits for its predicate on the host
         # every trip (with 32 environments, 32 updates per iteration: 4 trips, not 32).
-        params, opt, mem, refer, loss = jax.lax.fori_loop(0, n, one_update, carry, unroll=min(n, 8))
-        metrics = state.metrics.replace(loss=state.metrics.loss + loss, updates=state.metrics.updates + n)
+        carry = jax.lax.fori_loop(0, n - 1, lambda i, c: one_update(i, c)[0], carry, unroll=max(1, min(n - 1, 8)))
+        # Only the last update sums its loss (XLA drops the sum elsewhere): the logged loss is the
+        # mean over one update per iteration, weighted by n so that loss / updates stays a mean.
+        (params, opt, mem, refer), loss = one_update(n - 1, carry, with_loss=True)
+        metrics = state.metrics.replace(loss=state.metrics.loss + n * loss, updates=state.metrics.updates + n)
         return state.replace(policy_params=params, policy_opt=opt, replay=mem, refer=refer, metrics=metrics)
 
     # -- chunks

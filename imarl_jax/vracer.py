@@ -137,8 +137,10 @@ def sample_losses(params, policy: Policy, batch: replay.Batch, gamma, beta, cuto
 
 
 def gradient_step(params, opt_state, refer: ReferState, batch: replay.Batch, hp: HParams, policy: Policy,
-                  optimizer: optax.GradientTransformation, log_rho_clip: float):
-    """Loss, gradient and Adam step on one minibatch; returns (params, opt_state, loss, aux)."""
+                  optimizer: optax.GradientTransformation, log_rho_clip: float, with_loss: bool = True):
+    """Loss, gradient and Adam step on one minibatch; returns (params, opt_state, loss, aux).
+    With `with_loss` false the loss is None: XLA then drops its sum (on a GPU, about 3 kernels of
+    an update's 27: training sums it for one update per iteration)."""
     # During the value warm-up beta is 0 in the loss: no policy term, the full KL to the behaviour.
     beta = jnp.where(refer.num_updates.astype(jnp.float32) < hp.value_warmup, 0.0, refer.beta)
 
@@ -147,7 +149,11 @@ def gradient_step(params, opt_state, refer: ReferState, batch: replay.Batch, hp:
                                      hp.mean_penalty)
         return jnp.sum(losses), aux  # summed over the B x N samples of the minibatch
 
-    (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
+    if with_loss:
+        (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
+    else:
+        grads, aux = jax.grad(loss_fn, has_aux=True)(params)
+        loss = None
     direction, opt_state = optimizer.update(grads, opt_state, params)
     params = jax.tree_util.tree_map(lambda p, d: p - refer.learning_rate * d, params, direction)
     return params, opt_state, loss, aux
@@ -161,15 +167,16 @@ def next_refer(refer: ReferState, hp: HParams, mem: replay.ReplayMemory) -> Refe
     return ReferState(beta=beta, cutoff=cutoff, learning_rate=learning_rate, num_updates=num_updates)
 
 
-def update(params, opt_state, mem: replay.ReplayMemory, refer: ReferState, key: jax.Array, hp: HParams,
-           policy: Policy, optimizer: optax.GradientTransformation, batch_size: int, log_rho_clip: float):
-    """One V-RACER/ReF-ER policy update; returns (params, opt_state, mem, refer, stats)."""
-    batch = replay.sample(mem, key, batch_size)
+def update(params, opt_state, mem: replay.ReplayMemory, refer: ReferState, index: replay.Draw, hp: HParams,
+           policy: Policy, optimizer: optax.GradientTransformation, log_rho_clip: float, with_loss: bool = True):
+    """One V-RACER/ReF-ER policy update on the minibatch `index` (`replay.draw`); returns (params,
+    opt_state, mem, refer, loss), the loss None unless `with_loss`."""
+    batch = replay.gather(mem, index)
     params, opt_state, loss, aux = gradient_step(params, opt_state, refer, batch, hp, policy, optimizer,
-                                                 log_rho_clip)
+                                                 log_rho_clip, with_loss)
     mem = replay.write_back(mem, batch, aux["value"], aux["vtbc"], aux["rho"], aux["far"],
                             aux["pi_mean"], aux["pi_std"])
-    return params, opt_state, mem, next_refer(refer, hp, mem), {"loss": loss}
+    return params, opt_state, mem, next_refer(refer, hp, mem), loss
 
 
 def make_optimizer(config) -> optax.GradientTransformation:

@@ -110,6 +110,8 @@ def test_far_count_stays_equal_to_a_recount():
     for i in range(60):
         key, k1, k2 = jax.random.split(key, 3)
         batch = replay.sample(mem, k1, 6)  # small memory: duplicate indices are common
+        if i % 2:  # the write-back finds the duplicates itself, or takes `draw`'s
+            batch = batch.replace(unique=None)
         far = jax.random.bernoulli(k2, 0.4, (6, N))
         zeros = jnp.zeros((6, N))
         mem = write(mem, batch, zeros, zeros, zeros, far, jnp.zeros((6, N, A)), jnp.ones((6, N, A)))
@@ -118,6 +120,23 @@ def test_far_count_stays_equal_to_a_recount():
         recount = int(jnp.sum(mem.far[: int(mem.size)]))
         assert int(mem.far_count) == recount
     assert int(mem.far_count) > 0
+
+
+def test_minibatches_drawn_at_once_are_uniform_and_mark_their_duplicates_like_one_draw():
+    """`draw` with U minibatches (training draws all the updates of an iteration at once): each
+    minibatch's `unique` is what one draw would mark (the last sample of each (row, env)), and the
+    pairs are uniform over the stored ones, the last row and environment included."""
+    mem = replay.init(capacity=12, num_envs=3, num_agents=N, obs_dim=D, act_dim=A, episode_length=100)
+    mem = mem.replace(size=jnp.int32(4))
+    index = replay.draw(mem, jax.random.PRNGKey(1), 5, 2000)
+    rows, envs, unique = (np.asarray(x) for x in (index.rows, index.envs, index.unique))
+    assert rows.shape == envs.shape == unique.shape == (2000, 5)
+    for r, e, u in zip(rows[:50], envs[:50], unique[:50]):
+        flat = (r * 3 + e).tolist()
+        np.testing.assert_array_equal(u, [flat[i] not in flat[i + 1:] for i in range(5)])
+    assert not unique.all()  # 12 pairs, 5 draws: duplicates happen
+    counts = np.bincount((rows * 3 + envs).ravel(), minlength=12)
+    assert counts.shape == (12,) and counts.min() > 0.9 * counts.mean() and counts.max() < 1.1 * counts.mean()
 
 
 @pytest.mark.parametrize("chunk_rows", [3, 4, 100])

@@ -126,6 +126,21 @@ def test_training_updates_and_counts(trainer, advanced):
     assert m["episodes"][0] == 6 and np.isfinite(m["episode_return"][0]) and 0 <= m["rotation"][0] <= 1
 
 
+def test_an_update_without_its_loss_sum_is_the_same_update(trainer, advanced):
+    """Training sums the loss of one update per iteration (`with_loss`); the others must be the
+    same update: parameters, optimiser state and replay write-back equal, bitwise on the CPU."""
+    one = lambda tree: jax.tree_util.tree_map(lambda x: x[0], tree)  # noqa: E731
+    state = one(advanced[0])
+    index = replay.draw(state.replay, jax.random.PRNGKey(5), trainer.config.vracer.batch_size)
+    step = jax.jit(lambda with_loss: vracer.update(
+        state.policy_params, state.policy_opt, state.replay, state.refer, index, trainer.hparams().vracer,
+        trainer.policy, trainer.optimizer, trainer.config.vracer.log_rho_clip, with_loss), static_argnums=0)
+    summed, unsummed = step(True), step(False)
+    assert unsummed[4] is None and np.isfinite(float(summed[4]))
+    for a, b in zip(jax.tree_util.tree_leaves(summed[:4]), jax.tree_util.tree_leaves(unsummed[:4])):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
 def test_value_warmup_is_an_update_with_beta_zero_in_the_loss_for_the_first_k_updates(trainer, advanced):
     """`vracer.value_warmup` K: while fewer than K updates were made, one update is exactly the update
     with beta = 0 in its loss (no policy term, the full KL to the behaviour) and the ReF-ER schedule
@@ -136,9 +151,9 @@ def test_value_warmup_is_an_update_with_beta_zero_in_the_loss_for_the_first_k_up
     k = int(refer.num_updates)
     assert k > 0 and 0.0 < float(refer.beta) < 1.0
     v = hp.vracer
-    step = jax.jit(lambda refer_, hp_: vracer.update(params, opt_state, mem, refer_, jax.random.PRNGKey(3), hp_,
-                                                     trainer.policy, trainer.optimizer, trainer.config.vracer.batch_size,
-                                                     trainer.config.vracer.log_rho_clip))
+    index = replay.draw(mem, jax.random.PRNGKey(3), trainer.config.vracer.batch_size)
+    step = jax.jit(lambda refer_, hp_: vracer.update(params, opt_state, mem, refer_, index, hp_, trainer.policy,
+                                                     trainer.optimizer, trainer.config.vracer.log_rho_clip))
     warm = step(refer, v.replace(value_warmup=jnp.float32(k + 1)))
     beta0 = step(refer.replace(beta=jnp.float32(0.0)), v)
     plain = step(refer, v)

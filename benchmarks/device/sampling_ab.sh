@@ -1,0 +1,29 @@
+#!/bin/bash
+# Issue 3, session 55: the minibatches of an iteration drawn at once and the loss summed for one
+# update per iteration, against an older checkout (BASE, e.g. ecd207d) on one card, in one call
+# (about 450 s on a fresh machine: give it 560 s). Forward-RL throughput at 32 and 1 environments
+# per iteration, old and new alternated twice (the second pair compiles from the cache), then
+# update_cost.py's `update`, `update_no_loss` and `fixed_batch` on this checkout.
+#
+#   rm -rf runs/base && mkdir -p runs/base && git archive ecd207d imarl_jax envs benchmarks configs pyproject.toml | tar -x -C runs/base
+#   bash benchmarks/device/sampling_ab.sh runs/base     # carry runs/base (under 1 MB); JSON lines in $OUT
+set -u
+BASE=${1:-runs/base}
+nvidia-smi --query-gpu=name --format=csv,noheader
+export JAX_COMPILATION_CACHE_DIR=$PWD/.jax_cache
+T0=$(date +%s); B=${BUDGET:-540}
+left() { echo $(( B - ($(date +%s) - T0) )); }
+tp() { (cd "$1" && timeout "$5" python benchmarks/train_throughput.py --cases forward_rl --seeds 1 --iterations "$3" \
+          --set train.num_envs="$2" 2>&1 | grep '^{' | sed "s/^{/{\"code\": \"$4\", \"num_envs\": $2, /"); }
+for e in 32 1; do
+  it=500; [ $e = 1 ] && it=2000
+  for v in old new new old; do
+    d=.; [ $v = old ] && d=$BASE
+    [ "$(left)" -gt 70 ] && tp "$d" $e $it $v 100 | tee -a "$OUT/sampling_ab.jsonl"
+    echo "t=$(( $(date +%s) - T0 ))"
+  done
+done
+[ "$(left)" -gt 80 ] && timeout $(( $(left) - 5 )) python benchmarks/update_cost.py --updates 4000 \
+    --variants update update_no_loss fixed_batch --set replay.capacity=32768 --set replay.start_size=8192 2>&1 \
+    | grep '^{' | sed 's/^{/{"code": "new", /' | tee -a "$OUT/sampling_ab.jsonl"
+echo "t=$(( $(date +%s) - T0 ))"
