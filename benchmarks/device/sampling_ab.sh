@@ -27,3 +27,12 @@ done
     --variants update update_no_loss fixed_batch --set replay.capacity=32768 --set replay.start_size=8192 2>&1 \
     | grep '^{' | sed 's/^{/{"code": "new", /' | tee -a "$OUT/sampling_ab.jsonl"
 echo "t=$(( $(date +%s) - T0 ))"
+# The optimised HLO of update_no_loss's loop (training's update but the last of each iteration), to
+# count its kernels beside session 52's fixed_batch (33): $OUT/update_no_loss_hlo.tgz
+if [ "$(left)" -gt 60 ]; then
+  rm -rf /tmp/hlo; XLA_FLAGS="--xla_dump_to=/tmp/hlo --xla_dump_hlo_as_text" timeout $(( $(left) - 15 )) \
+      python benchmarks/update_cost.py --updates 200 --variants update_no_loss \
+      --set replay.capacity=32768 --set replay.start_size=8192 2>&1 | grep '^{'
+  (cd /tmp/hlo && tar czf "$OUT/update_no_loss_hlo.tgz" $(ls | grep 'after_optimizations.txt$'))
+fi
+echo "t=$(( $(date +%s) - T0 ))"
