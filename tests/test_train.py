@@ -192,6 +192,45 @@ def test_iteration_body_has_no_branches_and_rows_follow_the_iteration_index(trai
     assert int(states.refer.num_updates[0]) == int(trainer.updates_before(jnp.int32(n)))
 
 
+def _primitives(jaxpr) -> set:
+    """Names of every primitive in a jaxpr, its sub-jaxprs (loop bodies, branches) included."""
+    names = set()
+    for eqn in jaxpr.eqns:
+        names.add(eqn.primitive.name)
+        for value in eqn.params.values():
+            for sub in value if isinstance(value, (list, tuple)) else [value]:
+                inner = getattr(sub, "jaxpr", sub)
+                if hasattr(inner, "eqns"):
+                    names |= _primitives(inner)
+    return names
+
+
+def test_the_updates_of_an_iteration_draw_no_random_numbers_inside_their_loop():
+    """One draw per iteration of all its minibatches (`replay.draw`): the loop of updates has no
+    random primitive (on a GPU each stream was kernels in every update), and the loss is summed
+    only after it."""
+    trainer = train.make_train(tiny_config("train.num_envs=4"))   # 4 updates: a loop of 3, then one
+    assert trainer.updates_per_iteration == 4
+    state = jax.tree_util.tree_map(lambda x: x[0], train.init_states(trainer, [0]))
+    closed = jax.make_jaxpr(lambda s: trainer.iteration(s, trainer.hparams(), jnp.int32(0), True))(state)
+    loops = []
+
+    def find(jaxpr):
+        for eqn in jaxpr.eqns:
+            if eqn.primitive.name == "scan" and "dot_general" in _primitives(eqn.params["jaxpr"].jaxpr):
+                loops.append(eqn.params["jaxpr"].jaxpr)
+            for value in eqn.params.values():
+                for sub in value if isinstance(value, (list, tuple)) else [value]:
+                    inner = getattr(sub, "jaxpr", sub)
+                    if hasattr(inner, "eqns"):
+                        find(inner)
+    find(closed.jaxpr)
+    assert len(loops) == 1   # the updates' loop (the iteration's scans of agents have no matmul)
+    body = _primitives(loops[0])
+    assert not body & {"random_bits", "threefry2x32", "random_split", "random_fold_in"}
+    assert "random_bits" in _primitives(closed.jaxpr) or "threefry2x32" in _primitives(closed.jaxpr)
+
+
 def test_no_replay_sized_copy_runs_per_iteration(trainer):
     """SPEC 3: no per-update work proportional to replay capacity. XLA adds a copy of a whole
     replay field when a read of it has no data path to a later write (session 6: the cached own
