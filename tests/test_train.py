@@ -192,17 +192,19 @@ def test_iteration_body_has_no_branches_and_rows_follow_the_iteration_index(trai
     assert int(states.refer.num_updates[0]) == int(trainer.updates_before(jnp.int32(n)))
 
 
-def _primitives(jaxpr) -> set:
-    """Names of every primitive in a jaxpr, its sub-jaxprs (loop bodies, branches) included."""
-    names = set()
+def _equations(jaxpr):
+    """Every equation of a jaxpr and of its sub-jaxprs (loop bodies, branches), outermost first."""
     for eqn in jaxpr.eqns:
-        names.add(eqn.primitive.name)
+        yield eqn
         for value in eqn.params.values():
             for sub in value if isinstance(value, (list, tuple)) else [value]:
                 inner = getattr(sub, "jaxpr", sub)
                 if hasattr(inner, "eqns"):
-                    names |= _primitives(inner)
-    return names
+                    yield from _equations(inner)
+
+
+def _primitives(jaxpr) -> set:
+    return {eqn.primitive.name for eqn in _equations(jaxpr)}
 
 
 def test_the_updates_of_an_iteration_draw_no_random_numbers_inside_their_loop():
@@ -213,18 +215,8 @@ def test_the_updates_of_an_iteration_draw_no_random_numbers_inside_their_loop():
     assert trainer.updates_per_iteration == 4
     state = jax.tree_util.tree_map(lambda x: x[0], train.init_states(trainer, [0]))
     closed = jax.make_jaxpr(lambda s: trainer.iteration(s, trainer.hparams(), jnp.int32(0), True))(state)
-    loops = []
-
-    def find(jaxpr):
-        for eqn in jaxpr.eqns:
-            if eqn.primitive.name == "scan" and "dot_general" in _primitives(eqn.params["jaxpr"].jaxpr):
-                loops.append(eqn.params["jaxpr"].jaxpr)
-            for value in eqn.params.values():
-                for sub in value if isinstance(value, (list, tuple)) else [value]:
-                    inner = getattr(sub, "jaxpr", sub)
-                    if hasattr(inner, "eqns"):
-                        find(inner)
-    find(closed.jaxpr)
+    loops = [eqn.params["jaxpr"].jaxpr for eqn in _equations(closed.jaxpr)
+             if eqn.primitive.name == "scan" and "dot_general" in _primitives(eqn.params["jaxpr"].jaxpr)]
     assert len(loops) == 1   # the updates' loop (the iteration's scans of agents have no matmul)
     body = _primitives(loops[0])
     assert not body & {"random_bits", "threefry2x32", "random_split", "random_fold_in"}
