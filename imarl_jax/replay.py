@@ -198,29 +198,33 @@ def insert(mem: ReplayMemory, obs, action, mu_mean, mu_std, reward, value, termi
         far_count=mem.far_count - removed)
 
 
-def _next_vtbc(mem: ReplayMemory, rows: jax.Array, envs: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """V-tbc of s_{t+1} for entries (rows, envs): 0 after a terminal step, V(s_final) after a
-    truncation; and [B] whether the entry is the newest row of a running episode, whose successor
-    is not stored yet: the update bootstraps it with its own V(s_t) from the current network
-    (`vracer.sample_losses`). Reading the cached V here instead would be a read of the stored V
-    with no data path to its write-back, and XLA then copies the whole field on every update to
-    keep the old one alive (benchmarks/hlo_copies.py)."""
-    following = mem.visits[(rows + 1) % mem.rows, envs, :, VTBC]
-    ends = mem.ends[rows, envs]
-    final = mem.final_value[ends[:, FINAL_SLOT], envs]
-    terminated, truncated = ends[:, TERMINATED] > 0, ends[:, TRUNCATED] > 0
-    value = jnp.where(truncated[..., None], final, following)
-    own = (rows == (mem.cursor - 1) % mem.rows) & ~terminated & ~truncated
-    return jnp.where(terminated[..., None], 0.0, value), own
-
-
 @struct.dataclass
 class Draw:
-    """Which entries minibatches take: rows, envs and `unique` (the last sample with its (row, env)
-    in its minibatch), each [B], or [U, B] for U minibatches drawn at once."""
+    """Which entries minibatches take, each [B], or [U, B] for U minibatches drawn at once: rows,
+    envs, `unique` (the last sample with its (row, env) in its minibatch), and what each entry's
+    successor is where replay's episode ends say so (`at`)."""
     rows: jax.Array
     envs: jax.Array
     unique: jax.Array
+    ended: jax.Array      # the entry's episode terminated or was truncated at it
+    end_value: jax.Array  # [..., N] the V-tbc of s_{t+1} where it ended: 0 if terminal, V(s_final) if truncated
+    own: jax.Array        # the newest row of a running episode (its successor is not stored yet)
+
+
+def at(mem: ReplayMemory, rows: jax.Array, envs: jax.Array) -> Draw:
+    """The `Draw` of entries (rows, envs), [B] or [U, B]. The episode ends, final values and cursor
+    it reads change only at an insert or at amortised refreshes, never in an update, so training
+    reads them once per iteration for all its updates (on a GPU each gather is a kernel); only the
+    V-tbc of the next row, which updates rewrite, is left to `gather`."""
+    last = functools.partial(_last_occurrence, num_envs=mem.num_envs)
+    unique = last(rows, envs) if rows.ndim == 1 else jax.vmap(last)(rows, envs)
+    ends = mem.ends[rows, envs]
+    terminated, truncated = ends[..., TERMINATED] > 0, ends[..., TRUNCATED] > 0
+    final = mem.final_value[ends[..., FINAL_SLOT], envs]
+    ended = terminated | truncated
+    return Draw(rows=rows, envs=envs, unique=unique, ended=ended,
+                end_value=jnp.where(terminated[..., None], 0.0, final),
+                own=(rows == (mem.cursor - 1) % mem.rows) & ~ended)
 
 
 def draw(mem: ReplayMemory, key: jax.Array, batch_size: int, num_batches: int | None = None) -> Draw:
@@ -232,21 +236,27 @@ def draw(mem: ReplayMemory, key: jax.Array, batch_size: int, num_batches: int | 
     instead of once per update."""
     shape = (batch_size,) if num_batches is None else (num_batches, batch_size)
     pair = jax.random.randint(key, shape, 0, jnp.maximum(mem.size, 1) * mem.num_envs)
-    rows, envs = pair // mem.num_envs, pair % mem.num_envs
-    last = functools.partial(_last_occurrence, num_envs=mem.num_envs)
-    unique = last(rows, envs) if num_batches is None else jax.vmap(last)(rows, envs)
-    return Draw(rows=rows, envs=envs, unique=unique)
+    return at(mem, pair // mem.num_envs, pair % mem.num_envs)
+
+
+def next_vtbc(mem: ReplayMemory, index: Draw) -> jax.Array:
+    """[B, N] V-tbc of s_{t+1} for one minibatch: the stored V-tbc of the next row while the
+    episode runs, else `index.end_value`. Where `index.own`, the update bootstraps with its own
+    V(s_t) from the current network instead (`vracer.sample_losses`): reading the cached V here
+    would be a read of the stored V with no data path to its write-back, and XLA then copies the
+    whole field on every update to keep the old one alive (benchmarks/hlo_copies.py)."""
+    following = mem.visits[(index.rows + 1) % mem.rows, index.envs, :, VTBC]
+    return jnp.where(index.ended[..., None], index.end_value, following)
 
 
 def gather(mem: ReplayMemory, index: Draw) -> Batch:
     """The minibatch at `index` (one minibatch: [B] fields)."""
     rows, envs = index.rows, index.envs
-    next_vtbc, bootstrap_own = _next_vtbc(mem, rows, envs)
     x, visits = mem.steps[rows, envs], mem.visits[rows, envs]  # one gather per packed array
     d, a = mem.obs_dim, mem.act_dim
     return Batch(rows=rows, envs=envs, obs=x[..., :d], action=x[..., d:d + a], mu_mean=x[..., d + a:d + 2 * a],
-                 mu_std=x[..., d + 2 * a:], reward=visits[..., REWARD], next_vtbc=next_vtbc,
-                 bootstrap_own=bootstrap_own, visits=visits, unique=index.unique)
+                 mu_std=x[..., d + 2 * a:], reward=visits[..., REWARD], next_vtbc=next_vtbc(mem, index),
+                 bootstrap_own=index.own, visits=visits, unique=index.unique)
 
 
 def sample(mem: ReplayMemory, key: jax.Array, batch_size: int) -> Batch:

@@ -81,8 +81,8 @@ def test_next_vtbc_of_samples_uses_boundaries():
     rng = np.random.default_rng(1)
     mem, log = fill(mem, 3, rng, term_at={(0, 0)}, trunc_at={(1, 1)})
     mem = replay.refresh_vtbc(mem, 0.9)
-    nv, own = replay._next_vtbc(mem, jnp.asarray([0, 0, 1, 1, 2]), jnp.asarray([0, 1, 0, 1, 0]))
-    nv = np.asarray(nv)
+    index = replay.at(mem, jnp.asarray([0, 0, 1, 1, 2]), jnp.asarray([0, 1, 0, 1, 0]))
+    nv, own = np.asarray(replay.next_vtbc(mem, index)), index.own
     np.testing.assert_allclose(nv[0], 0.0)                                 # terminal
     np.testing.assert_allclose(nv[1], np.asarray(mem.vtbc[1, 1]))          # linked to the next row
     np.testing.assert_allclose(nv[3], log[1]["final_value"][1])            # truncated: V(s_final)

@@ -207,9 +207,10 @@ def _primitives(jaxpr) -> set:
     return {eqn.primitive.name for eqn in _equations(jaxpr)}
 
 
-def test_the_updates_of_an_iteration_draw_no_random_numbers_inside_their_loop():
+def test_the_updates_of_an_iteration_draw_no_random_numbers_and_read_no_episode_ends_inside_their_loop():
     """One draw per iteration of all its minibatches (`replay.draw`): the loop of updates has no
-    random primitive (on a GPU each stream was kernels in every update), and the loss is summed
+    random primitive (on a GPU each stream was kernels in every update) and gathers nothing from
+    replay's episode ends or final values (read once by `replay.at`), and the loss is summed
     only after it."""
     trainer = train.make_train(tiny_config("train.num_envs=4"))   # 4 updates: a loop of 3, then one
     assert trainer.updates_per_iteration == 4
@@ -220,6 +221,9 @@ def test_the_updates_of_an_iteration_draw_no_random_numbers_inside_their_loop():
     assert len(loops) == 1   # the updates' loop (the iteration's scans of agents have no matmul)
     body = _primitives(loops[0])
     assert not body & {"random_bits", "threefry2x32", "random_split", "random_fold_in"}
+    gathered = [eqn.invars[0].aval.shape for eqn in _equations(loops[0]) if eqn.primitive.name == "gather"]
+    assert state.replay.visits.shape in gathered   # the next rows' V-tbc, which updates rewrite
+    assert state.replay.ends.shape not in gathered and state.replay.final_value.shape not in gathered
     assert "random_bits" in _primitives(closed.jaxpr) or "threefry2x32" in _primitives(closed.jaxpr)
 
 

@@ -7,8 +7,10 @@
 #
 #   rm -rf runs/base && mkdir -p runs/base && git archive ecd207d imarl_jax envs benchmarks configs pyproject.toml | tar -x -C runs/base
 #   bash benchmarks/device/sampling_ab.sh runs/base     # carry runs/base (under 1 MB); JSON lines in $OUT
+# With a second checkout MID (session 56: 97c4f1f, before the episode ends were read once per
+# iteration), E = 32 runs old, mid, new, new, mid, old: `sampling_ab.sh runs/base runs/mid`.
 set -u
-BASE=${1:-runs/base}
+BASE=${1:-runs/base}; MID=${2:-}
 nvidia-smi --query-gpu=name --format=csv,noheader
 export JAX_COMPILATION_CACHE_DIR=$PWD/.jax_cache
 T0=$(date +%s); B=${BUDGET:-540}
@@ -17,8 +19,9 @@ tp() { (cd "$1" && timeout "$5" python benchmarks/train_throughput.py --cases fo
           --set train.num_envs="$2" 2>&1 | grep '^{' | sed "s/^{/{\"code\": \"$4\", \"num_envs\": $2, /"); }
 for e in 32 1; do
   it=500; [ $e = 1 ] && it=2000
-  for v in old new new old; do
-    d=.; [ $v = old ] && d=$BASE
+  order="old new new old"; [ -n "$MID" ] && [ $e = 32 ] && order="old mid new new mid old"
+  for v in $order; do
+    d=.; [ $v = old ] && d=$BASE; [ $v = mid ] && d=$MID
     [ "$(left)" -gt 70 ] && tp "$d" $e $it $v 100 | tee -a "$OUT/sampling_ab.jsonl"
     echo "t=$(( $(date +%s) - T0 ))"
   done
