@@ -1,7 +1,8 @@
 #!/bin/bash
 # Issue 3, session 55: the minibatches of an iteration drawn at once and the loss summed for one
 # update per iteration, against an older checkout (BASE, e.g. ecd207d) on one card, in one call
-# (about 450 s on a fresh machine: give it 560 s). Forward-RL throughput at 32 and 1 environments
+# (give it 560 s; on a fresh H200 in session 56 the first run of each code did not finish in 100 s,
+# so each run now gets up to 180 s and a run that times out says so). Forward-RL throughput at 32 and 1 environments
 # per iteration, old and new alternated twice (the second pair compiles from the cache), then
 # update_cost.py's `update`, `update_no_loss` and `fixed_batch` on this checkout.
 #
@@ -16,13 +17,15 @@ export JAX_COMPILATION_CACHE_DIR=$PWD/.jax_cache
 T0=$(date +%s); B=${BUDGET:-540}
 left() { echo $(( B - ($(date +%s) - T0) )); }
 tp() { (cd "$1" && timeout "$5" python benchmarks/train_throughput.py --cases forward_rl --seeds 1 --iterations "$3" \
-          --set train.num_envs="$2" 2>&1 | grep '^{' | sed "s/^{/{\"code\": \"$4\", \"num_envs\": $2, /"); }
+          --set train.num_envs="$2" > /tmp/tp.log 2>&1; rc=$?
+      grep '^{' /tmp/tp.log | sed "s/^{/{\"code\": \"$4\", \"num_envs\": $2, /"
+      [ $rc = 0 ] || echo "code $4, E = $2: exit $rc after $(( $(date +%s) - T0 )) s (124: its timeout of $5 s)" >&2); }
 for e in 32 1; do
   it=500; [ $e = 1 ] && it=2000
   order="old new new old"; [ -n "$MID" ] && [ $e = 32 ] && order="old mid new new mid old"
   for v in $order; do
     d=.; [ $v = old ] && d=$BASE; [ $v = mid ] && d=$MID
-    [ "$(left)" -gt 70 ] && tp "$d" $e $it $v 100 | tee -a "$OUT/sampling_ab.jsonl"
+    [ "$(left)" -gt 70 ] && tp "$d" $e $it $v $(( $(left) < 185 ? $(left) - 5 : 180 )) | tee -a "$OUT/sampling_ab.jsonl"
     echo "t=$(( $(date +%s) - T0 ))"
   done
 done
