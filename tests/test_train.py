@@ -210,8 +210,8 @@ def _primitives(jaxpr) -> set:
 def test_the_updates_of_an_iteration_draw_no_random_numbers_and_read_no_episode_ends_inside_their_loop():
     """One draw per iteration of all its minibatches (`replay.draw`): the loop of updates has no
     random primitive (on a GPU each stream was kernels in every update) and gathers nothing from
-    replay's episode ends or final values (read once by `replay.at`), and the loss is summed
-    only after it."""
+    replay's episode ends or final values (read once by `replay.at`). That an update without its
+    loss sum is the same update is the test above."""
     trainer = train.make_train(tiny_config("train.num_envs=4"))   # 4 updates: a loop of 3, then one
     assert trainer.updates_per_iteration == 4
     state = jax.tree_util.tree_map(lambda x: x[0], train.init_states(trainer, [0]))

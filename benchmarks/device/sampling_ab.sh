@@ -1,10 +1,10 @@
 #!/bin/bash
 # Issue 3, session 55: the minibatches of an iteration drawn at once and the loss summed for one
 # update per iteration, against an older checkout (BASE, e.g. ecd207d) on one card, in one call
-# (give it 560 s; on a fresh H200 in session 56 the first run of each code did not finish in 100 s,
-# so each run now gets up to 180 s and a run that times out says so). Forward-RL throughput at 32 and 1 environments
-# per iteration, old and new alternated twice (the second pair compiles from the cache), then
-# update_cost.py's `update`, `update_no_loss` and `fixed_batch` on this checkout.
+# (give it 560 s; on a fresh H200 in session 56 the first run of each code did not finish in
+# 100 s, so each run now gets up to 180 s and a run that times out says so). Forward-RL throughput
+# at 32 and 1 environments per iteration, old and new alternated twice (the second pair compiles
+# from the cache), then update_cost.py's `update`, `update_no_loss` and `fixed_batch` here.
 #
 #   rm -rf runs/base && mkdir -p runs/base && git archive ecd207d imarl_jax envs benchmarks configs pyproject.toml | tar -x -C runs/base
 #   bash benchmarks/device/sampling_ab.sh runs/base     # carry runs/base (under 1 MB); JSON lines in $OUT
