@@ -1,7 +1,7 @@
 """Training throughput of the swarm (and MJX Hopper) configurations, one JSON line per case.
 
     python benchmarks/train_throughput.py [--cases forward_rl irl hopper_rl hopper_irl] [--seeds 1 8]
-                                          [--iterations 2000]
+                                          [--iterations 2000] [--config FILE] [--set KEY=VALUE ...]
 
 Cases: `forward_rl` (configs/swarm_rl.yaml) and `irl` (configs/swarm_irl.yaml, whose demonstration
 file is generated first if missing); `hopper_rl` and `hopper_irl` (configs/hopper_*.yaml; the IRL
@@ -88,12 +88,15 @@ def measure(config, seeds: int, iterations: int, case: str) -> dict:
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--cases", nargs="+", default=["forward_rl"], choices=sorted(CONFIGS))
+    parser.add_argument("--config", help="time this configuration file instead of the cases' (case name: its stem)")
     parser.add_argument("--set", action="append", default=[])
     parser.add_argument("--seeds", type=int, nargs="+", default=[1, 8])
     parser.add_argument("--iterations", type=int, default=2000)
     args = parser.parse_args(argv)
-    for case in args.cases:
-        config = cfg.load_config(CONFIGS[case], ["replay.start_size=2048", *args.set])
+    cases = {os.path.splitext(os.path.basename(args.config))[0]: args.config} if args.config else \
+        {case: CONFIGS[case] for case in args.cases}
+    for case, path in cases.items():
+        config = cfg.load_config(path, ["replay.start_size=2048", *args.set])
         runner.ensure_demos(config)
         for s in args.seeds:
             print(json.dumps(measure(config, s, args.iterations, case)), flush=True)
