@@ -158,6 +158,20 @@ def launches_per_iteration(hlo: str, iterations: int, unknown_trips: int = 1, sk
     return launches(entry) / iterations if entry else float("nan")
 
 
+def memory_mb(compiled) -> dict:
+    """XLA's buffer sizes of the compiled chunk, MB (state arguments, outputs aliased to them by the
+    donation, temporaries): whether a seed count fits the card before it runs (an H100 holds 72 GB
+    at the runs' memory fraction 0.9; near it XLA may rematerialise). Empty where the backend does
+    not report them."""
+    try:
+        m = compiled.memory_analysis()
+    except Exception:  # noqa: BLE001 -- not every backend implements it
+        return {}
+    names = ("argument_size_in_bytes", "output_size_in_bytes", "alias_size_in_bytes", "temp_size_in_bytes")
+    return {f"{n.removesuffix('_size_in_bytes')}_mb": round(getattr(m, n) / 1e6, 1) for n in names
+            if m is not None and hasattr(m, n)}
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--config", default="configs/swarm_rl.yaml")
@@ -177,7 +191,8 @@ def main(argv=None) -> None:
     keys = jnp.stack([jax.random.PRNGKey(s) for s in range(args.seeds)])
     state = jax.eval_shape(lambda k: jax.vmap(trainer.init, in_axes=(0, None))(k, hp), keys)  # shapes only
     advance = train.make_advance(trainer, n)
-    hlo = advance.lower(state, hp, jnp.int32(trainer.learning_starts()), demos).compile().as_text()
+    compiled = advance.lower(state, hp, jnp.int32(trainer.learning_starts()), demos).compile()
+    hlo = compiled.as_text()
     if args.dump:
         with open(args.dump, "w") as f:
             f.write(hlo)
@@ -191,7 +206,7 @@ def main(argv=None) -> None:
                       # The same with each rolled threefry loop (CPU only) counted as one operation.
                       "launches_per_iteration_rng_unrolled": round(launches_per_iteration(
                           hlo, n, unknown_trips=n // b, skip=rolled_rng_loops(hlo)), 1),
-                      "top": copies[:args.top], "backend": jax.default_backend(),
+                      **memory_mb(compiled), "top": copies[:args.top], "backend": jax.default_backend(),
                       "device": getattr(jax.devices()[0], "device_kind", "cpu"), "jax": jax.__version__,
                       "xla_flags": os.environ.get("XLA_FLAGS", "")}), flush=True)
 

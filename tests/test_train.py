@@ -238,7 +238,14 @@ def test_no_replay_sized_copy_runs_per_iteration(trainer):
     hp = trainer.hparams()
     state = jax.eval_shape(lambda: train.init_states(trainer, [0]))
     n = trainer.learning_starts() + 2 * trainer.block_length
-    hlo = train.make_advance(trainer, n).lower(state, hp, jnp.int32(0)).compile().as_text()
+    compiled = train.make_advance(trainer, n).lower(state, hp, jnp.int32(0)).compile()
+    hlo = compiled.as_text()
+    # The state is donated: XLA writes the new state into the old one's buffers (all but a few
+    # scalars that the chunk resets), so a chunk needs no second copy of replay.
+    memory = compiled.memory_analysis()
+    nbytes = lambda tree: sum(x.size * x.dtype.itemsize for x in jax.tree_util.tree_leaves(tree))  # noqa: E731
+    assert memory.alias_size_in_bytes >= max(nbytes(state.replay), 0.99 * nbytes(state))
+    assert set(hlo_copies.memory_mb(compiled)) == {"argument_mb", "output_mb", "alias_mb", "temp_mb"}
     rows, envs = state.replay.visits.shape[1:3]
     replay_shaped = re.compile(rf"\[(1,)?{rows},{envs}[,\]]")
     copies = hlo_copies.large_copies(hlo, 0)

@@ -5,6 +5,8 @@
 # card. Training throughput of configs/swarm_irl_24_neighbours.yaml, 4 vmapped seeds, one
 # environment per iteration, folded then plain, then plain again (the first run pays the compile
 # cache's warm-up). Give the call 560 s; each run gets at most 170 s (a fresh card's first compile).
+# With the time left, hlo_copies.py on the folded program (compile only): per-iteration copies, which a
+# replay-sized one would explain, and XLA's memory (CPU: 15.8 GB of state and 4.5 GB of temporaries).
 #   bash benchmarks/device/irl24_speed.sh      # JSON lines in $OUT/irl24_speed.jsonl
 set -u
 nvidia-smi --query-gpu=name --format=csv,noheader
@@ -20,3 +22,7 @@ for folded in true false true; do
   grep '^{' /tmp/speed.log | sed "s/^{/{\"folded_bias\": $folded, /" | tee -a "$OUT/irl24_speed.jsonl"
   echo "t=$(( $(date +%s) - T0 ))"
 done
+t=$(( $(left) - 5 ))
+[ "$t" -gt 60 ] && timeout "$t" python benchmarks/hlo_copies.py --config configs/swarm_irl_24_neighbours.yaml --seeds ${SEEDS:-4} \
+    --top 8 2>&1 | grep '^{' | tee -a "$OUT/irl24_speed.jsonl"
+echo "t=$(( $(date +%s) - T0 ))"
