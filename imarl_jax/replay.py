@@ -278,8 +278,11 @@ def write_back(mem: ReplayMemory, batch: Batch, value, vtbc, rho, far, pi_mean, 
     unique = _last_occurrence(batch.rows, batch.envs, mem.num_envs) if batch.unique is None else batch.unique
     rows = jnp.where(unique, batch.rows, mem.rows)  # out of bounds: dropped
     old = mem.visits[batch.rows, batch.envs] if batch.visits is None else batch.visits
+    # One masked integer sum over [B, N], not per entry and then over B: the H100's HLO had three
+    # kernels for the latter (session 57), this may fuse into one (not yet measured on a card).
+    # The counts are small integers, so the result is the same bit for bit.
+    delta = jnp.sum(jnp.where(unique[:, None], far.astype(jnp.int32) - old[..., FAR].astype(jnp.int32), 0))
     far = far.astype(jnp.float32)
-    delta = jnp.sum(jnp.where(unique, jnp.sum(far, axis=-1) - jnp.sum(old[..., FAR], axis=-1), 0)).astype(jnp.int32)
     new = jnp.concatenate([value[..., None], vtbc[..., None], rho[..., None], far[..., None], old[..., REWARD:PI],
                            pi_mean, pi_std], -1)
     # Dropped duplicates write the old entries, so that the write depends on the read (see insert).
