@@ -242,8 +242,9 @@ def test_no_replay_sized_copy_runs_per_iteration(trainer):
     hlo = compiled.as_text()
     # The state is donated: XLA writes the new state into the old one's buffers (all but a few
     # scalars that the chunk resets), so a chunk needs no second copy of replay.
+    import train_throughput
     memory = compiled.memory_analysis()
-    nbytes = lambda tree: sum(x.size * x.dtype.itemsize for x in jax.tree_util.tree_leaves(tree))  # noqa: E731
+    nbytes = train_throughput.state_bytes
     assert memory.alias_size_in_bytes >= max(nbytes(state.replay), 0.99 * nbytes(state))
     assert set(hlo_copies.memory_mb(compiled)) == {"argument_mb", "output_mb", "alias_mb", "temp_mb"}
     rows, envs = state.replay.visits.shape[1:3]
