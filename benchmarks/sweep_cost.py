@@ -25,7 +25,9 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
 
+from hlo_copies import memory_mb  # noqa: E402
 from iteration_cost import timed  # noqa: E402
 from imarl_jax import config as cfg  # noqa: E402
 from imarl_jax import runner, sweep, train  # noqa: E402
@@ -67,7 +69,11 @@ def main(argv=None) -> None:
     starts = trainer.learning_starts()
     state = train.init_states(trainer, list(range(per_program)), hp)
     state_bytes = sum(x.nbytes for x in jax.tree_util.tree_leaves(state)) // per_program
+    peak_after_init = peak_bytes()
     advance = train.make_advance(trainer, n)
+    # XLA's buffers of the chunk program (the same program fills and learns): what sets the points
+    # a card holds, beside the state itself.
+    program_memory = memory_mb(advance.lower(state, hp, jnp.int32(0), demos).compile())
     state, compile_fill = timed(advance, state, hp, 0, demos)
     state, fill = timed(advance, state, hp, n, demos)
     state, _ = timed(advance, state, hp, 2 * n, demos)  # ends where learning starts (rescaling, GCL start)
@@ -86,6 +92,7 @@ def main(argv=None) -> None:
         "learn_point_updates_per_s": round(per_program * trainer.updates_per_iteration / (learn_ms / 1e3), 1),
         "compile_and_first_call_s": round(compile_fill, 1), "first_learning_call_s": round(compile_learn, 1),
         "state_bytes_per_point": int(state_bytes), "peak_bytes": peak_bytes(),
+        "peak_bytes_after_init": peak_after_init, "program_memory": program_memory,
         "total_steps": config.train.total_steps, "reward_updates_per_program": int(reward_updates),
         "extrapolated_program_s": round(program_s, 1),
         "extrapolated_grid_s": round(program_s * programs_per_group * len(groups), 1),

@@ -178,11 +178,16 @@ def insert(mem: ReplayMemory, obs, action, mu_mean, mu_std, reward, value, termi
     final_value_all = mem.final_value.at[slot, env_index].set(keep(final_value, mem.final_value[slot, env_index]))
     finals = mem.final_obs.shape[0]
     put = lambda array, new: jax.lax.dynamic_update_index_in_dim(array, new.astype(array.dtype), row, 0)  # noqa: E731
-    # The overwritten row's far samples leave the count; new entries are on-policy. The new flags
-    # are computed from the count (`removed < 0` is always false) so that the write depends on the
-    # read: XLA cannot order a read with no data path to the write, and copies the whole field to
-    # keep the old one alive, every iteration (benchmarks/hlo_copies.py).
+    # The overwritten row's far samples leave the count; new entries are on-policy. XLA cannot
+    # order a read of the row with no data path to its in-place write, and then copies the whole
+    # field to keep the old one alive, every iteration (benchmarks/hlo_copies.py). A data path
+    # from one reader is not enough: the GPU compiler of the IRL program duplicated the sum into
+    # a second fusion that had none, and copied `visits` twice per iteration (about 1.9 GB at
+    # 4 seeds of 24 neighbours, most of a 5x slowdown; RESULTS session 58). The barrier makes the
+    # write take the field only after the count is computed. `cleared` (`removed < 0` is always
+    # false) keeps the data path for compilers that ignore barriers.
     removed = jnp.sum(mem.visits[row, ..., FAR]).astype(jnp.int32)
+    removed, visits_field = jax.lax.optimization_barrier((removed, mem.visits))
     cleared = jnp.broadcast_to(jnp.where(removed < 0, 1.0, 0.0), value.shape)
     column = lambda x: x[..., None].astype(jnp.float32)  # noqa: E731
     steps = jnp.concatenate([obs, action, mu_mean, mu_std], axis=-1)
@@ -190,7 +195,7 @@ def insert(mem: ReplayMemory, obs, action, mu_mean, mu_std, reward, value, termi
                               column(reward), mu_mean, mu_std], axis=-1)
     ends = jnp.stack([terminated.astype(jnp.int32), truncated.astype(jnp.int32), slot, mem.next_episode_step], -1)
     return mem.replace(
-        steps=put(mem.steps, steps), visits=put(mem.visits, visits), ends=put(mem.ends, ends),
+        steps=put(mem.steps, steps), visits=put(visits_field, visits), ends=put(mem.ends, ends),
         next_episode_step=jnp.where(terminated | truncated, 0, mem.next_episode_step + 1),
         final_obs=final_obs_all, final_value=final_value_all,
         final_cursor=jnp.where(truncated, (slot + 1) % finals, slot),

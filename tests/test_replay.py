@@ -169,3 +169,26 @@ def test_rescaling_uses_filled_rows_only():
     np.testing.assert_allclose(np.asarray(std), filled.std(0), rtol=1e-5)
     scaled = replay.rescale(mem, mean, std)
     np.testing.assert_allclose(np.asarray(scaled.obs[:6]).reshape(-1, D).mean(0), 0.0, atol=1e-5)
+
+
+def test_insert_writes_visits_only_after_the_far_count_read():
+    """Without the barrier the GPU compiler duplicated the read of the overwritten row into a
+    fusion with no data path to the in-place write, and copied the whole `visits` field twice per
+    iteration (RESULTS session 58); the CPU HLO shows no copy either way, so this checks the
+    program's structure: the write takes the field from a barrier that also holds the count."""
+    mem = replay.init(capacity=16, num_envs=E, num_agents=N, obs_dim=D, act_dim=A, episode_length=100)
+    z = lambda *shape: np.zeros(shape, np.float32)  # noqa: E731
+    flags = np.zeros(E, bool)
+    args = (mem, z(E, N, D), z(E, N, A), z(E, N, A), z(E, N, A), z(E, N), z(E, N), flags, flags,
+            z(E, N, D), z(E, N))
+    closed = jax.make_jaxpr(replay.insert)(*args)
+    paths = [jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_flatten_with_path(args)[0]]
+    visits_in = closed.jaxpr.invars[next(i for i, p in enumerate(paths) if p.endswith(".visits"))]
+    barriers = [e for e in closed.jaxpr.eqns if e.primitive.name == "optimization_barrier"]
+    barrier = next((e for e in barriers if visits_in in e.invars), None)
+    assert barrier is not None, "no optimization barrier holds `visits` before its write"
+    visits_out = barrier.outvars[barrier.invars.index(visits_in)]
+    field = [jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_flatten_with_path(mem)[0]].index(".visits")
+    result = closed.jaxpr.outvars[field]
+    writer = next(e for e in closed.jaxpr.eqns if result in e.outvars)
+    assert visits_out in writer.invars and visits_in not in writer.invars  # the raw field is never written
