@@ -11,7 +11,10 @@ iteration of the whole batch, bytes of training state per point, the device's pe
 the backend reports it, and the wall time of the full grid at `train.total_steps` extrapolated
 from those two rates: per group, filling up to `replay.start_size` then learning (the reward
 updates, about 10 ms each on an H200, are not in the rate; their count is printed), times the
-number of groups, with the points of a group in programs of `--points` each. The extrapolation
+number of groups, with the points of a group in programs of `--points` each. A group is one of
+the config's programs: `train.max_vmapped` (12 in the sweep config) splits the grid's groups, so
+`--points 24` needs `--set train.max_vmapped=0`. Also printed: XLA's buffers of the chunk program
+and the peak after the state's initialisation (what sets the points a card holds). The extrapolation
 is stated as such in docs/RESULTS.md (issue 5 asks for the 144-point grid within a GPU-hour).
 """
 

@@ -1,10 +1,12 @@
 # The paper's hyper-parameter grid for swarm IMARL (144 points; the authors ran each for up to
 # 24 h on a 12-core Xeon): reward update interval x reward width x demonstration batch x
-# background batch. Interval and minibatch sizes are traced, so each reward width is one program
+# background batch. Interval and minibatch sizes are traced, so each reward width is one group
 # of 4 x 4 x 3 = 48 vmapped points (times --seeds); the 3 widths run one after another.
 #   python -m imarl_jax.train --config configs/swarm_irl_sweep.yaml [--set train.total_steps=...]
-# Memory: each point holds its own replay (about 1.3 GB): 48 points need ~63 GB, so on one 80 GB
-# GPU run it with fewer points per program (e.g. --sweep gcl.demo_batch=1,4) or a smaller replay.
+# Memory: each point holds its own replay (1.39 GB) and XLA adds about 1.07 GB of temporaries, so
+# an 80 GB card holds 12 points per program (24 ran out of memory; RESULTS, session 59):
+# `train.max_vmapped` splits each width's 48 points into 4 programs (with --seeds S, of 12 // S
+# points). On an H200 try --set train.max_vmapped=24.
 env:
   name: swarm
   num_fish: 25
@@ -15,6 +17,7 @@ train:
   num_envs: 1
   log_every: 50000
   checkpoint_every: 500000
+  max_vmapped: 12
 replay:
   capacity: 262144
   start_size: 131072

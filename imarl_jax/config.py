@@ -49,6 +49,8 @@ class TrainConfig:
     tensorboard: bool = spec(False)
     progress: bool = spec(True, doc="show a progress bar")
     eval_episodes: int = spec(2, low=0, doc="mean-policy episodes rolled out for the run's light export")
+    max_vmapped: int = spec(0, low=0, doc="most grid points x seeds in one program of a sweep (0: a whole "
+                            "group); a larger group runs as several programs, one after another")
     scan_unroll: int = spec(1, low=1, doc="iterations per trip of the compiled loop over a block (speed "
                             "only: fewer loop trips, each waiting for its predicate; 1: not unrolled)")
 

@@ -260,6 +260,7 @@ def run_sweep(config_path: str | None, overrides: Sequence[str], sweeps: Sequenc
               time_limit_s: float | None = None) -> dict:
     """A grid (the config file's `sweep:` section and `sweeps`, "section.key=v1,v2,..."): each group
     of the grid is one program, run (or resumed from `resume`) in its own sub-directory."""
+    from envs.schema import ConfigError
     from imarl_jax import sweep
     from imarl_jax.config import DEFAULT_CONFIG, read_yaml, with_saved_defaults
     if resume:
@@ -277,7 +278,10 @@ def run_sweep(config_path: str | None, overrides: Sequence[str], sweeps: Sequenc
         data = apply_overrides(data, overrides)
         name = os.path.splitext(os.path.basename(config_path or "quickstart.yaml"))[0]
         out = out_dir or os.path.join("runs", name + "_sweep")
-    groups = sweep.plan(data, grid)  # validates every grid point before anything compiles
+    groups = sweep.plan(data, grid, num_seeds)  # validates every grid point before anything compiles
+    if resume and [g.points for g in groups] != [g["points"] for g in saved["groups"]]:
+        raise ConfigError(f"--resume {resume}: its programs' grid points differ from {os.path.join(out, 'sweep.json')}"
+                          " (train.max_vmapped or the seeds changed?)")
     if not resume:
         sweep.save_plan(out, groups, grid, num_seeds)
         save_config(from_dict(data), os.path.join(out, "base_config.yaml"))

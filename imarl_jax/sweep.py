@@ -11,6 +11,8 @@ traced keys have a static part: `gcl.reward_every` values run on the schedule of
 common divisor (each point masks the updates that are not its own), the minibatch sizes
 `gcl.demo_batch` / `gcl.background_batch` compile at their maximum and mask the rest, and
 `vracer.mean_penalty` compiles its loss term when any point's lambda is above 0 (0 adds nothing).
+`train.max_vmapped` caps the points x seeds of one program: a larger group is split into several
+programs run one after another (the paper's 48-point groups need 12 per program on an 80 GB card).
 """
 
 from __future__ import annotations
@@ -92,23 +94,30 @@ def override(key: str, value: Any) -> str:
     return f"{key}={json.dumps(value)}"
 
 
-def plan(data: dict, grid: dict[str, list]) -> list[Group]:
+def plan(data: dict, grid: dict[str, list], num_seeds: int = 1) -> list[Group]:
     """Split a grid into groups of one program each; every point's config is validated here,
-    before anything compiles."""
+    before anything compiles. A group with more than `train.max_vmapped` points x seeds runs as
+    several programs of at most that many, one after another (memory: one card holds only so many
+    replays)."""
     if "env.name" in grid:
         raise ConfigError("--sweep env.name: sweep one environment at a time")
     traced = {k: v for k, v in grid.items() if k in TRACED}
     static = {k: v for k, v in grid.items() if k not in TRACED}
     groups = []
-    for index, combo in enumerate(itertools.product(*static.values()) if static else [()]):
+    for combo in itertools.product(*static.values()) if static else [()]:
         fixed = dict(zip(static, combo))
-        points = [dict(zip(traced, c)) for c in itertools.product(*traced.values())] if traced else [{}]
-        point_configs = [from_dict(apply_overrides(data, [override(k, v) for k, v in {**fixed, **p}.items()]))
-                         for p in points]
-        cover = {k: _STATIC_COVER[k]([p[k] for p in points]) for k in traced if k in _STATIC_COVER}
-        config = from_dict(apply_overrides(data, [override(k, v) for k, v in {**fixed, **cover}.items()]))
-        name = "group_" + str(index) if static else "."
-        groups.append(Group(name=name, static=fixed, config=config, points=points, point_configs=point_configs))
+        all_points = [dict(zip(traced, c)) for c in itertools.product(*traced.values())] if traced else [{}]
+        all_configs = [from_dict(apply_overrides(data, [override(k, v) for k, v in {**fixed, **p}.items()]))
+                       for p in all_points]
+        limit = all_configs[0].train.max_vmapped
+        per_program = len(all_points) if limit == 0 else max(1, limit // num_seeds)
+        chunks = range(0, len(all_points), per_program)
+        for start in chunks:
+            points, point_configs = all_points[start:start + per_program], all_configs[start:start + per_program]
+            cover = {k: _STATIC_COVER[k]([p[k] for p in points]) for k in traced if k in _STATIC_COVER}
+            config = from_dict(apply_overrides(data, [override(k, v) for k, v in {**fixed, **cover}.items()]))
+            name = f"group_{len(groups)}" if static or len(chunks) > 1 else "."
+            groups.append(Group(name=name, static=fixed, config=config, points=points, point_configs=point_configs))
     return groups
 
 

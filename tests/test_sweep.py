@@ -37,6 +37,28 @@ def test_plan_splits_traced_and_static_values():
     assert g.point_configs[-1].gcl.demo_batch == 16 and g.point_configs[0].vracer.learning_rate == 1e-4
 
 
+def test_max_vmapped_splits_a_group_into_programs_of_points_times_seeds(tmp_path):
+    grid = sweep.parse_sweeps(["gcl.reward_every=1000,5000,15000", "vracer.learning_rate=1e-4,3e-4",
+                               "networks.reward_width=32,64"])
+    whole = sweep.plan(tiny_data(), grid)
+    split = sweep.plan(tiny_data("train.max_vmapped=5"), grid, num_seeds=2)  # 2 points x 2 seeds each
+    assert [len(g.points) for g in whole] == [6, 6] and [len(g.points) for g in split] == [2, 2, 2] * 2
+    assert [g.name for g in split] == [f"group_{i}" for i in range(6)]
+    assert [p for g in split for p in g.points] == [p for g in whole for p in g.points]  # same order
+    assert [g.static for g in split[:3]] == [whole[0].static] * 3
+    # each program's static cover is its own points' (the whole group's gcd is 1000)
+    assert whole[0].config.gcl.reward_every == 1000
+    assert [g.config.gcl.reward_every for g in split[:3]] == [1000, 5000, 15000]
+    assert sweep.plan(tiny_data("train.max_vmapped=1"), grid, num_seeds=4)[0].points == [whole[0].points[0]]
+    # a resume must find the programs it was started with
+    from imarl_jax.config import save_config
+    out = str(tmp_path / "grid")
+    sweep.save_plan(out, split, grid, num_seeds=2)
+    save_config(cfg.from_dict(tiny_data("train.max_vmapped=5")), os.path.join(out, "base_config.yaml"))
+    with pytest.raises(cfg.ConfigError, match="max_vmapped"):
+        runner.run_sweep(None, ["train.max_vmapped=0"], [], resume=out, progress=False)
+
+
 def test_mean_penalty_is_traced_and_its_term_compiled_when_any_point_uses_it():
     (g,) = sweep.plan(tiny_data(), sweep.parse_sweeps(["vracer.mean_penalty=0,1.5"]))
     assert [p["vracer.mean_penalty"] for p in g.points] == [0, 1.5]
@@ -180,7 +202,10 @@ def test_sweep_section_of_a_config_file():
     data = read_yaml(os.path.join(ROOT, "configs", "swarm_irl_sweep.yaml"))
     grid = sweep.grid_from_config(data.pop("sweep"))
     groups = sweep.plan(data, grid)
-    assert len(groups) == 3 and sum(len(g.points) for g in groups) == 144
+    # 3 reward widths x 48 traced points, 12 per program (`train.max_vmapped`: an 80 GB card holds 12)
+    assert len(groups) == 12 and sum(len(g.points) for g in groups) == 144
+    assert {g.static["networks.reward_width"] for g in groups} == {32, 64, 128}
+    assert [len(g.points) for g in sweep.plan(data, grid, num_seeds=2)] == [6] * 24
     with pytest.raises(cfg.ConfigError, match="sweep"):
         sweep.grid_from_config({"vracer.beta": 0.3})
 
