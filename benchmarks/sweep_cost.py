@@ -14,7 +14,8 @@ updates, about 10 ms each on an H200, are not in the rate; their count is printe
 number of groups, with the points of a group in programs of `--points` each. A group is one of
 the config's programs: `train.max_vmapped` (12 in the sweep config) splits the grid's groups, so
 `--points 24` needs `--set train.max_vmapped=0`. Also printed: XLA's buffers of the chunk program
-and the peak after the state's initialisation (what sets the points a card holds). The extrapolation
+and the device's peak after the state's initialisation, the compile and each call (what sets the
+points a card holds). The extrapolation
 is stated as such in docs/RESULTS.md (issue 5 asks for the 144-point grid within a GPU-hour).
 """
 
@@ -23,6 +24,7 @@ import json
 import math
 import os
 import sys
+import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
@@ -36,9 +38,9 @@ from imarl_jax import config as cfg  # noqa: E402
 from imarl_jax import runner, sweep, train  # noqa: E402
 
 
-def peak_bytes():
+def peak_bytes(key: str = "peak_bytes_in_use"):
     stats = getattr(jax.devices()[0], "memory_stats", lambda: None)()
-    return (stats or {}).get("peak_bytes_in_use")
+    return (stats or {}).get(key)
 
 
 def main(argv=None) -> None:
@@ -76,13 +78,25 @@ def main(argv=None) -> None:
     advance = train.make_advance(trainer, n)
     # XLA's buffers of the chunk program (the same program fills and learns): what sets the points
     # a card holds, beside the state itself.
-    program_memory = memory_mb(advance.lower(state, hp, jnp.int32(0), demos).compile())
-    state, compile_fill = timed(advance, state, hp, 0, demos)
-    state, fill = timed(advance, state, hp, n, demos)
-    state, _ = timed(advance, state, hp, 2 * n, demos)  # ends where learning starts (rescaling, GCL start)
+    # The calls below run this compiled program itself (no second compile by the jit's dispatch),
+    # and the device's peak is read after the compile and after each call: session 59's peak sat
+    # 25.8 GB above the program's buffers, and this says in which phase it is reached.
+    compile_start = time.perf_counter()
+    compiled = advance.lower(state, hp, jnp.int32(0), demos).compile()
+    compile_s = time.perf_counter() - compile_start
+    program_memory = memory_mb(compiled)
+    peaks = {"init": peak_after_init, "compile": peak_bytes()}
+    state, first_fill = timed(compiled, state, hp, 0, demos)
+    peaks["fill_1"] = peak_bytes()
+    state, fill = timed(compiled, state, hp, n, demos)
+    state, _ = timed(compiled, state, hp, 2 * n, demos)  # ends where learning starts (rescaling, GCL start)
+    peaks["fill_3"] = peak_bytes()
     assert starts == 3 * n
-    state, compile_learn = timed(advance, state, hp, starts, demos)  # compiled already: the first learning block
-    state, learn = timed(advance, state, hp, starts + n, demos)
+    state, compile_learn = timed(compiled, state, hp, starts, demos)  # the first learning block
+    peaks["learn_1"] = peak_bytes()
+    state, learn = timed(compiled, state, hp, starts + n, demos)
+    peaks["learn_2"] = peak_bytes()
+    compile_fill = compile_s + first_fill
     total_iterations = math.ceil(config.train.total_steps / e)
     fill_ms, learn_ms = 1e3 * fill / n, 1e3 * learn / n
     program_s = (full_starts * fill_ms + (total_iterations - full_starts) * learn_ms) / 1e3
@@ -95,7 +109,8 @@ def main(argv=None) -> None:
         "learn_point_updates_per_s": round(per_program * trainer.updates_per_iteration / (learn_ms / 1e3), 1),
         "compile_and_first_call_s": round(compile_fill, 1), "first_learning_call_s": round(compile_learn, 1),
         "state_bytes_per_point": int(state_bytes), "peak_bytes": peak_bytes(),
-        "peak_bytes_after_init": peak_after_init, "program_memory": program_memory,
+        "peak_bytes_after_init": peak_after_init, "peak_bytes_by_phase": peaks,
+        "bytes_in_use_at_end": peak_bytes("bytes_in_use"), "program_memory": program_memory,
         "total_steps": config.train.total_steps, "reward_updates_per_program": int(reward_updates),
         "extrapolated_program_s": round(program_s, 1),
         "extrapolated_grid_s": round(program_s * programs_per_group * len(groups), 1),
