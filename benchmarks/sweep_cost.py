@@ -1,7 +1,7 @@
 """Wall time and memory of a hyper-parameter grid, measured on one group and extrapolated: one JSON line.
 
     python benchmarks/sweep_cost.py [--config configs/swarm_irl_sweep.yaml] [--group 0]
-                                    [--points 48] [--iterations 500] [--set k=v ...]
+                                    [--points 48] [--iterations 500] [--compile-first] [--set k=v ...]
 
 Builds one group of the config's grid (`sweep.plan`: one program, its traced points vmapped),
 keeps its first `--points` points, and times one call of filling iterations and one of learning
@@ -15,7 +15,8 @@ number of groups, with the points of a group in programs of `--points` each. A g
 the config's programs: `train.max_vmapped` (12 in the sweep config) splits the grid's groups, so
 `--points 24` needs `--set train.max_vmapped=0`. Also printed: XLA's buffers of the chunk program
 and the device's peak after the state's initialisation, the compile and each call (what sets the
-points a card holds). The extrapolation
+points a card holds; with `--compile-first` the program is compiled from the state's shapes before
+the state is allocated, so that the compile's buffers and the state are never on the card at once). The extrapolation
 is stated as such in docs/RESULTS.md (issue 5 asks for the 144-point grid within a GPU-hour).
 """
 
@@ -50,6 +51,8 @@ def main(argv=None) -> None:
     parser.add_argument("--points", type=int, default=None, help="traced points per program (default: all)")
     parser.add_argument("--iterations", type=int, default=500)
     parser.add_argument("--set", action="append", default=[])
+    parser.add_argument("--compile-first", action="store_true",
+                        help="compile the program from the state's shapes before the state is allocated")
     args = parser.parse_args(argv)
     data = cfg.read_yaml(args.config)
     grid = sweep.grid_from_config(data.pop("sweep", None))
@@ -72,20 +75,31 @@ def main(argv=None) -> None:
     demos = trainer.demo_data()
     hp = train.batch_hparams([train.hparams_of(c) for c in point_configs], 1)
     starts = trainer.learning_starts()
-    state = train.init_states(trainer, list(range(per_program)), hp)
-    state_bytes = sum(x.nbytes for x in jax.tree_util.tree_leaves(state)) // per_program
-    peak_after_init = peak_bytes()
+    seeds = list(range(per_program))
     advance = train.make_advance(trainer, n)
-    # XLA's buffers of the chunk program (the same program fills and learns): what sets the points
-    # a card holds, beside the state itself.
-    # The calls below run this compiled program itself (no second compile by the jit's dispatch),
-    # and the device's peak is read after the compile and after each call: session 59's peak sat
-    # 25.8 GB above the program's buffers, and this says in which phase it is reached.
-    compile_start = time.perf_counter()
-    compiled = advance.lower(state, hp, jnp.int32(0), demos).compile()
-    compile_s = time.perf_counter() - compile_start
+
+    def compile_program(example):
+        # XLA's buffers of the chunk program (the same program fills and learns): what sets the
+        # points a card holds, beside the state itself. The calls below run this compiled program
+        # itself (no second compile by the jit's dispatch).
+        start = time.perf_counter()
+        return advance.lower(example, hp, jnp.int32(0), demos).compile(), time.perf_counter() - start
+
+    # The device's peak is read after each phase: session 61 found the compile's peak (the GPU
+    # autotuner) at the state plus three times the program's temporaries. `--compile-first`
+    # compiles from the state's shapes before the state exists, so those buffers never meet it.
+    if args.compile_first:
+        compiled, compile_s = compile_program(jax.eval_shape(lambda: train.init_states(trainer, seeds, hp)))
+        peaks = {"compile": peak_bytes()}
+        state = train.init_states(trainer, seeds, hp)
+        peaks["init"] = peak_bytes()
+    else:
+        state = train.init_states(trainer, seeds, hp)
+        peaks = {"init": peak_bytes()}
+        compiled, compile_s = compile_program(state)
+        peaks["compile"] = peak_bytes()
+    state_bytes = sum(x.nbytes for x in jax.tree_util.tree_leaves(state)) // per_program
     program_memory = memory_mb(compiled)
-    peaks = {"init": peak_after_init, "compile": peak_bytes()}
     state, first_fill = timed(compiled, state, hp, 0, demos)
     peaks["fill_1"] = peak_bytes()
     state, fill = timed(compiled, state, hp, n, demos)
@@ -109,7 +123,7 @@ def main(argv=None) -> None:
         "learn_point_updates_per_s": round(per_program * trainer.updates_per_iteration / (learn_ms / 1e3), 1),
         "compile_and_first_call_s": round(compile_fill, 1), "first_learning_call_s": round(compile_learn, 1),
         "state_bytes_per_point": int(state_bytes), "peak_bytes": peak_bytes(),
-        "peak_bytes_after_init": peak_after_init, "peak_bytes_by_phase": peaks,
+        "peak_bytes_after_init": peaks["init"], "compile_first": args.compile_first, "peak_bytes_by_phase": peaks,
         "bytes_in_use_at_end": peak_bytes("bytes_in_use"), "program_memory": program_memory,
         "total_steps": config.train.total_steps, "reward_updates_per_program": int(reward_updates),
         "extrapolated_program_s": round(program_s, 1),
