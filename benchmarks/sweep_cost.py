@@ -39,7 +39,8 @@ from imarl_jax import config as cfg  # noqa: E402
 from imarl_jax import runner, sweep, train  # noqa: E402
 
 
-def peak_bytes(key: str = "peak_bytes_in_use"):
+def device_memory(key: str = "peak_bytes_in_use"):
+    """One of the device's memory statistics (None where the backend has none, e.g. the CPU)."""
     stats = getattr(jax.devices()[0], "memory_stats", lambda: None)()
     return (stats or {}).get(key)
 
@@ -90,26 +91,26 @@ def main(argv=None) -> None:
     # compiles from the state's shapes before the state exists, so those buffers never meet it.
     if args.compile_first:
         compiled, compile_s = compile_program(jax.eval_shape(lambda: train.init_states(trainer, seeds, hp)))
-        peaks = {"compile": peak_bytes()}
+        peaks = {"compile": device_memory()}
         state = train.init_states(trainer, seeds, hp)
-        peaks["init"] = peak_bytes()
+        peaks["init"] = device_memory()
     else:
         state = train.init_states(trainer, seeds, hp)
-        peaks = {"init": peak_bytes()}
+        peaks = {"init": device_memory()}
         compiled, compile_s = compile_program(state)
-        peaks["compile"] = peak_bytes()
+        peaks["compile"] = device_memory()
     state_bytes = sum(x.nbytes for x in jax.tree_util.tree_leaves(state)) // per_program
     program_memory = memory_mb(compiled)
     state, first_fill = timed(compiled, state, hp, 0, demos)
-    peaks["fill_1"] = peak_bytes()
+    peaks["fill_1"] = device_memory()
     state, fill = timed(compiled, state, hp, n, demos)
     state, _ = timed(compiled, state, hp, 2 * n, demos)  # ends where learning starts (rescaling, GCL start)
-    peaks["fill_3"] = peak_bytes()
+    peaks["fill_3"] = device_memory()
     assert starts == 3 * n
     state, compile_learn = timed(compiled, state, hp, starts, demos)  # the first learning block
-    peaks["learn_1"] = peak_bytes()
+    peaks["learn_1"] = device_memory()
     state, learn = timed(compiled, state, hp, starts + n, demos)
-    peaks["learn_2"] = peak_bytes()
+    peaks["learn_2"] = device_memory()
     compile_fill = compile_s + first_fill
     total_iterations = math.ceil(config.train.total_steps / e)
     fill_ms, learn_ms = 1e3 * fill / n, 1e3 * learn / n
@@ -122,9 +123,9 @@ def main(argv=None) -> None:
         "fill_ms_per_iteration": round(fill_ms, 3), "learn_ms_per_iteration": round(learn_ms, 3),
         "learn_point_updates_per_s": round(per_program * trainer.updates_per_iteration / (learn_ms / 1e3), 1),
         "compile_and_first_call_s": round(compile_fill, 1), "first_learning_call_s": round(compile_learn, 1),
-        "state_bytes_per_point": int(state_bytes), "peak_bytes": peak_bytes(),
+        "state_bytes_per_point": int(state_bytes), "peak_bytes": device_memory(),
         "peak_bytes_after_init": peaks["init"], "compile_first": args.compile_first, "peak_bytes_by_phase": peaks,
-        "bytes_in_use_at_end": peak_bytes("bytes_in_use"), "program_memory": program_memory,
+        "bytes_in_use_at_end": device_memory("bytes_in_use"), "program_memory": program_memory,
         "total_steps": config.train.total_steps, "reward_updates_per_program": int(reward_updates),
         "extrapolated_program_s": round(program_s, 1),
         "extrapolated_grid_s": round(program_s * programs_per_group * len(groups), 1),
