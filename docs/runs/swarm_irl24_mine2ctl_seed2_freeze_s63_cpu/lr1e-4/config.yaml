@@ -16,10 +16,10 @@ env:
   init_radius_factor: 0.1
   max_init_tries: 8
 train:
-  total_steps: 5450000
+  total_steps: 5600000
   num_envs: 1
   log_every: 50000
-  checkpoint_every: 50000
+  checkpoint_every: 1000000
   seed: 2
   updates_per_step: 1.0
   keep_checkpoints: 1
