@@ -248,12 +248,51 @@ def episode_log_q(step_log_prob: Callable, obs: jax.Array, action: jax.Array, le
     return trajectory_sum(step_log_prob(obs, action), length)
 
 
-def demo_columns(step_log_prob: Callable, demos: DemoData, rescale: Callable) -> jax.Array:
-    """log q of every demonstration trajectory -> [K*N] (episode-major), one episode at a time."""
-    def one(episode):
-        obs, action, length = episode
-        return episode_log_q(step_log_prob, rescale(obs), action, length)
-    return jax.lax.map(one, (demos.obs, demos.action, demos.length)).reshape(-1)
+# Episodes per trip of the cache loops below. Why: on a GPU one episode (T N rows through the
+# policy) is a few microseconds of work behind a fixed launch cost, so a trip per episode made the
+# 24-neighbour cache update 90 trips and 19 ms (RESULTS session 61); 4 episodes of 25 fish are
+# 100k rows, the size of a replay refresh chunk, so the reward update's peak memory stays as it was.
+EPISODE_CHUNK = 4
+
+
+def over_episode_chunks(count: int, chunk: int, body: Callable, init):
+    """fori_loop of `body(start, c, carry)` over episode chunks [start, start + c) of `count`
+    episodes, c = min(chunk, count). The last chunk is shifted back to end at `count`: it
+    recomputes and rewrites entries an earlier chunk wrote, with the same values."""
+    c = max(1, min(chunk, count))
+    return jax.lax.fori_loop(0, -(-count // c), lambda i, carry: body(jnp.minimum(i * c, count - c), c, carry), init)
+
+
+def episodes_log_q(step_log_prob: Callable, obs: jax.Array, action: jax.Array, length: jax.Array) -> jax.Array:
+    """`episode_log_q` of c episodes at once (obs [c, T, N, D]) -> [c, N]."""
+    return jax.vmap(lambda o, a, l: episode_log_q(step_log_prob, o, a, l))(obs, action, length)
+
+
+def _slice(x, start, c):
+    return jax.lax.dynamic_slice_in_dim(x, start, c)
+
+
+def demo_columns(step_log_prob: Callable, demos: DemoData, rescale: Callable, chunk: int = EPISODE_CHUNK
+                 ) -> jax.Array:
+    """log q of every demonstration trajectory -> [K*N] (episode-major), `chunk` episodes a trip."""
+    k, n = demos.obs.shape[0], demos.obs.shape[2]
+
+    def body(start, c, out):
+        q = episodes_log_q(step_log_prob, rescale(_slice(demos.obs, start, c)), _slice(demos.action, start, c),
+                           _slice(demos.length, start, c))
+        return jax.lax.dynamic_update_slice_in_dim(out, q, start, 0)
+    return over_episode_chunks(k, chunk, body, jnp.zeros((k, n), jnp.float32)).reshape(-1)
+
+
+def background_row(step_log_prob: Callable, bg: BackgroundSet, chunk: int = EPISODE_CHUNK) -> jax.Array:
+    """log q of every background slot's trajectories -> [S, N], slots read in place by dynamic
+    slices: `lax.map` over the slot axis made vmapped seeds transpose the whole background set to
+    slots-first and back (960 MB each way at 24 neighbours, 4 seeds)."""
+    def body(start, c, rows):
+        q = episodes_log_q(step_log_prob, _slice(bg.obs, start, c), _slice(bg.action, start, c),
+                           _slice(bg.length, start, c))
+        return jax.lax.dynamic_update_slice_in_dim(rows, q, start, 0)
+    return over_episode_chunks(bg.slots, chunk, body, jnp.zeros((bg.slots, bg.obs.shape[2]), jnp.float32))
 
 
 # ----------------------------------------------------------------------------- background set and cache
@@ -270,7 +309,7 @@ def init_background(slots: int, steps: int, agents: int, obs_dim: int, act_dim: 
 
 def insert(state: GCLState, obs: jax.Array, action: jax.Array, length: jax.Array, snapshot, step: jax.Array,
            log_prob_fn: Callable, controller_fns: Sequence[Callable], demos: DemoData, rescale: Callable,
-           valid: jax.Array | bool = True) -> GCLState:
+           valid: jax.Array | bool = True, chunk: int = EPISODE_CHUNK) -> GCLState:
     """Put one episode (obs [T, N, D] rescaled) and its policy snapshot into the oldest slot, then
     recompute that slot's cache row (the snapshot on every trajectory) and its N columns (every
     distribution on the new trajectories). `controller_fns`: the per-step log-densities of the
@@ -290,17 +329,17 @@ def insert(state: GCLState, obs: jax.Array, action: jax.Array, length: jax.Array
     snapshot_fn = lambda o, a: log_prob_fn(snapshot, o, a)  # noqa: E731
     # Row: the new snapshot on the demonstrations and on every background slot (empty ones too:
     # their columns are never sampled).
-    row_demo = demo_columns(snapshot_fn, demos, rescale)
-    # A loop reading slot i in place: `lax.map` over the slot axis made vmapped seeds transpose
-    # the whole background set to slots-first and back (960 MB each way at 24 neighbours, 4 seeds).
-    def slot_row(i, rows):
-        return rows.at[i].set(episode_log_q(snapshot_fn, bg.obs[i], bg.action[i], bg.length[i]))
-    row_background = jax.lax.fori_loop(0, bg.slots, slot_row, jnp.zeros((bg.slots, n), row_demo.dtype))
-    row = jnp.concatenate([row_demo, row_background.reshape(-1)])
-    # Columns: the controllers and every snapshot (the new one included) on the new trajectories.
+    row_demo = demo_columns(snapshot_fn, demos, rescale, chunk)
+    row = jnp.concatenate([row_demo, background_row(snapshot_fn, bg, chunk).reshape(-1)])
+    # Columns: the controllers and every snapshot (the new one included) on the new trajectories,
+    # `chunk` snapshots a trip (vmapped over their parameters).
     column_controllers = jnp.stack([episode_log_q(fn, obs, action, length) for fn in controller_fns])
-    column_snapshots = jax.lax.map(lambda p: episode_log_q(lambda o, a: log_prob_fn(p, o, a), obs, action, length),
-                                   bg.snapshots)
+
+    def snapshot_columns(start, c, out):
+        params = jax.tree_util.tree_map(lambda p: _slice(p, start, c), bg.snapshots)
+        q = jax.vmap(lambda p: episode_log_q(lambda o, a: log_prob_fn(p, o, a), obs, action, length))(params)
+        return jax.lax.dynamic_update_slice_in_dim(out, q, start, 0)
+    column_snapshots = over_episode_chunks(bg.slots, chunk, snapshot_columns, jnp.zeros((bg.slots, n), jnp.float32))
     columns = jnp.concatenate([column_controllers, column_snapshots], axis=0)   # [C + S, N]
     log_q = state.log_q.at[row_index].set(jnp.where(valid, row, state.log_q[row_index]))
     start = demos.num_trajectories + slot * n
@@ -311,7 +350,7 @@ def insert(state: GCLState, obs: jax.Array, action: jax.Array, length: jax.Array
 
 def insert_many(state: GCLState, obs: jax.Array, action: jax.Array, length: jax.Array, snapshot, step: jax.Array,
                 log_prob_fn: Callable, controller_fns: Sequence[Callable], demos: DemoData, rescale: Callable,
-                valid: jax.Array) -> GCLState:
+                valid: jax.Array, chunk: int = EPISODE_CHUNK) -> GCLState:
     """Insert the valid ones of M <= S episodes (obs [M, T, N, D] rescaled, oldest first), all with
     the same policy `snapshot`: the cache of M `insert` calls in a row, at a fraction of the cost.
 
@@ -339,11 +378,8 @@ def insert_many(state: GCLState, obs: jax.Array, action: jax.Array, length: jax.
                     last_insert_step=jnp.where(count > 0, jnp.asarray(step, jnp.int32), bg.last_insert_step))
     snapshot_fn = lambda o, a: log_prob_fn(snapshot, o, a)  # noqa: E731
     # The new rows: the snapshot on the demonstrations and on every slot's (new) contents.
-    row_demo = demo_columns(snapshot_fn, demos, rescale)
-    def slot_row(i, rows):
-        return rows.at[i].set(episode_log_q(snapshot_fn, bg.obs[i], bg.action[i], bg.length[i]))
-    row_background = jax.lax.fori_loop(0, s, slot_row, jnp.zeros((s, n), row_demo.dtype))
-    row = jnp.concatenate([row_demo, row_background.reshape(-1)])
+    row = jnp.concatenate([demo_columns(snapshot_fn, demos, rescale, chunk),
+                           background_row(snapshot_fn, bg, chunk).reshape(-1)])
     log_q = state.log_q.at[jnp.where(valid, fixed + slot, fixed + s)].set(
         jnp.broadcast_to(row, (m,) + row.shape), mode="drop")
     # The new columns: the controllers' rows, then every surviving older snapshot's row, on the
@@ -365,11 +401,12 @@ def insert_many(state: GCLState, obs: jax.Array, action: jax.Array, length: jax.
 def full_log_q(log_prob_fn: Callable, controller_fns: Sequence[Callable], background: BackgroundSet,
                demos: DemoData, rescale: Callable) -> jax.Array:
     """The whole cache from scratch: O(pool^2), for tests and for checking the incremental one."""
-    def row(step_fn):
-        demo = demo_columns(step_fn, demos, rescale)
+    def row(step_fn):   # one episode at a time, independent of the chunked loops it checks
+        demo = jax.lax.map(lambda ep: episode_log_q(step_fn, rescale(ep[0]), ep[1], ep[2]),
+                           (demos.obs, demos.action, demos.length))
         bg = jax.lax.map(lambda ep: episode_log_q(step_fn, *ep), (background.obs, background.action,
                                                                   background.length))
-        return jnp.concatenate([demo, bg.reshape(-1)])
+        return jnp.concatenate([demo.reshape(-1), bg.reshape(-1)])
     rows = [row(fn) for fn in controller_fns]
     rows += [row(lambda o, a, s=s: log_prob_fn(jax.tree_util.tree_map(lambda p: p[s], background.snapshots), o, a))
              for s in range(background.slots)]

@@ -43,11 +43,11 @@ def _empty_state(net, params, demos, slots):
                         log_q=jnp.zeros((1 + slots, columns)), num_updates=jnp.int32(0))
 
 
-def _fill(state, net, demos, inserts, key, lengths=None):
+def _fill(state, net, demos, inserts, key, lengths=None, chunk=gcl.EPISODE_CHUNK):
     log_prob = _log_prob_fn(net)
     controller_fn = gcl.controller_log_prob(state.controller, KIND, LOW, HIGH)
     rescale = lambda x: x  # noqa: E731
-    row0 = gcl.demo_columns(controller_fn, demos, rescale)
+    row0 = gcl.demo_columns(controller_fn, demos, rescale, chunk)
     state = state.replace(log_q=state.log_q.at[0, :row0.shape[0]].set(row0))
     for i in range(inserts):
         key, k_p, k_o, k_a = jax.random.split(key, 4)
@@ -56,7 +56,7 @@ def _fill(state, net, demos, inserts, key, lengths=None):
         action = jnp.clip(0.8 * jax.random.normal(k_a, (T, N, A)), LOW, HIGH)
         length = jnp.int32(T if lengths is None else lengths[i])
         state = gcl.insert(state, obs, action, length, params, jnp.int32(i), log_prob, (controller_fn,), demos,
-                           rescale)
+                           rescale, chunk=chunk)
     return state, log_prob, controller_fn
 
 
@@ -111,14 +111,17 @@ def test_controller_fit_survives_constant_features():
 # ----------------------------------------------------------------------------- cache
 
 
-def test_cache_after_many_fifo_inserts_equals_recomputation():
+@pytest.mark.parametrize("chunk", [1, 2, gcl.EPISODE_CHUNK])
+def test_cache_after_many_fifo_inserts_equals_recomputation(chunk):
+    """Episodes go through the cache loops `chunk` at a time (2: the last chunk of 3 demonstrations
+    and of 3 slots is shifted back over the first); the cache is the one recomputed one at a time."""
     net = _network()
     key = jax.random.PRNGKey(0)
     demos = _demos(key)
     params = net.init(key, jnp.zeros((D,)))
     state = _empty_state(net, params, demos, slots=3)
     state, log_prob, controller_fn = _fill(state, net, demos, inserts=8, key=jax.random.PRNGKey(1),
-                                           lengths=[5, 3, 5, 1, 4, 5, 2, 5])
+                                           lengths=[5, 3, 5, 1, 4, 5, 2, 5], chunk=chunk)
     assert int(state.background.filled) == 3 and int(state.background.cursor) == 8 % 3
     full = gcl.full_log_q(log_prob, (controller_fn,), state.background, demos, lambda x: x)
     np.testing.assert_allclose(state.log_q, full, rtol=1e-5, atol=1e-4)
