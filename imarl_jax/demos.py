@@ -13,6 +13,7 @@ rewards[t] is the environment reward of that transition.
     python -m imarl_jax.demos from-run --run runs/NAME --episodes 100 --out data/NAME_expert.npz
     python -m imarl_jax.demos random --num 20 --out runs/neg/random.npz   # swarm: uniform random turns
     python -m imarl_jax.demos merge A.npz B.npz --out AB.npz   # the episodes of both, one file
+    python -m imarl_jax.demos scale FILE --scale 0.3 --out CLUMP.npz   # swarm: each school packed or widened
     python -m imarl_jax.demos summary FILE [FILE ...] [--from-step 500]   # swarm: order and geometry
 """
 
@@ -158,6 +159,38 @@ def merge(paths: Sequence[str], out: str) -> str:
     meta = {"env": first.meta["env"], "package_version": __version__,
             "merged_from": [{"file": os.path.abspath(path), "episodes": p.num_episodes, "meta": p.meta}
                             for path, p in zip(paths, parts)]}
+    save(out, arrays, meta)
+    return out
+
+
+def scale_swarm(path: str, out: str, scale: float) -> str:
+    """The swarm episodes of `path` with every school's positions scaled by `scale` about its centre
+    at each step and the observations recomputed from them; headings, actions, rewards, rotation
+    and polarization stay (the order parameters and the rotation reward are scale-free).
+
+    Why: a probe of learned rewards and a source of negatives that needs no policy to find it.
+    Scale < 1 packs the demonstrated mill into a clump no demonstration is near; the frozen
+    24-neighbour rewards whose policies fell below 0.8 paid a policy's clump above the
+    demonstrations (RESULTS session 64). Scale > 1 widens the mill."""
+    if not scale > 0:
+        raise ConfigError(f"--scale: {scale} is out of range; must be > 0")
+    demos = load(path, env_name="swarm")
+    if "positions" not in demos.extras:
+        raise DemoFileError(f"{path}: not swarm episodes: no positions and headings recorded")
+    env = envs.make("swarm", **{k: v for k, v in demos.meta["env"].items() if k != "name"})
+    k, attraction = env.params.num_neighbours, env.zone.attraction
+
+    def episode(positions, headings):   # [T, N, 3] -> scaled positions, observations [T, N, 5 k]
+        centre = jnp.mean(positions, axis=1, keepdims=True)
+        scaled = centre + scale * (positions - centre)
+        obs = jax.vmap(lambda p, h: swarm.nearest_neighbour_features(p, h, k, attraction))(scaled, headings)
+        return scaled, obs
+    positions, obs = jax.jit(lambda p, h: jax.lax.map(lambda ph: episode(*ph), (p, h)))(
+        jnp.asarray(demos.extras["positions"]), jnp.asarray(demos.extras["headings"]))
+    arrays = {"obs": np.asarray(obs, np.float32), "actions": demos.actions, "rewards": demos.rewards,
+              "lengths": demos.lengths, **demos.extras, "positions": np.asarray(positions, np.float32)}
+    meta = {"env": demos.meta["env"], "package_version": __version__,
+            "scaled_from": {"file": os.path.abspath(path), "scale": scale, "meta": demos.meta}}
     save(out, arrays, meta)
     return out
 
@@ -399,6 +432,11 @@ def main(argv: Sequence[str] | None = None) -> None:
     me = sub.add_parser("merge", help="one file with the episodes of several (same environment and shapes)")
     me.add_argument("files", nargs="+", metavar="FILE")
     me.add_argument("--out", required=True)
+    sc = sub.add_parser("scale", help="swarm episodes with each school packed (scale < 1) or widened about its "
+                                      "centre, observations recomputed (a probe of rewards, negatives)")
+    sc.add_argument("file", metavar="FILE")
+    sc.add_argument("--scale", type=float, required=True)
+    sc.add_argument("--out", required=True)
     su = sub.add_parser("summary", help="swarm episodes of demonstration files: order parameters and geometry")
     su.add_argument("files", nargs="+", metavar="FILE")
     su.add_argument("--from-step", type=int, default=0, help="average over the steps from this one on")
@@ -417,6 +455,10 @@ def main(argv: Sequence[str] | None = None) -> None:
         print(json.dumps({"out": path, "episodes": demos.num_episodes,
                           "return_mean": float(np.mean(demos.meta["returns"])),
                           "length_mean": float(demos.lengths.mean())}))
+        return
+    if args.command == "scale":
+        path = scale_swarm(args.file, args.out, args.scale)
+        print(json.dumps({"out": path, "scale": args.scale, **swarm_summary(load(path, env_name="swarm"))}))
         return
     if args.command == "merge":
         path = merge(args.files, args.out)

@@ -184,3 +184,34 @@ def test_cmaes_tuning_improves_rotation_and_is_recorded(tmp_path):
     assert 0.6 <= radii[0] <= 2.0 and 0 <= radii[1] <= 20 and 0 <= radii[2] <= 20
     assert d.meta["env"]["repulsion_radius"] == pytest.approx(radii[0], rel=1e-6)
     assert d.meta["radii"]["attraction"] == pytest.approx(sum(radii), rel=1e-5)
+
+
+def test_scale_packs_each_school_about_its_centre_and_recomputes_the_observations(demo_file, tmp_path, capsys):
+    """`demos scale`: positions scaled about each step's centre (float64 NumPy), the observations
+    those of the scaled states, headings, actions and the scale-free order parameters unchanged;
+    scale 1 gives back the file's own observations."""
+    d = demos.load(demo_file)
+    env = envs.make("swarm", **SMALL)
+    same = demos.load(demos.scale_swarm(demo_file, str(tmp_path / "one.npz"), 1.0))
+    np.testing.assert_allclose(same.obs, d.obs, atol=1e-5)
+    out = str(tmp_path / "packed.npz")
+    demos.main(["scale", demo_file, "--scale", "0.5", "--out", out])
+    printed = json.loads(capsys.readouterr().out)
+    packed = demos.load(out, env_name="swarm", obs_dim=15, act_dim=2, num_agents=6)
+    pos = d.extras["positions"].astype(np.float64)
+    centre = pos.mean(axis=2, keepdims=True)
+    np.testing.assert_allclose(packed.extras["positions"], centre + 0.5 * (pos - centre), atol=1e-4)
+    for key in ("headings", "rotation", "polarization"):
+        np.testing.assert_array_equal(packed.extras[key], d.extras[key])
+    np.testing.assert_array_equal(packed.actions, d.actions)
+    s = swarm.SwarmState(jnp.asarray(packed.extras["positions"][2, 9]), jnp.asarray(packed.extras["headings"][2, 9]),
+                         jnp.int32(9))
+    np.testing.assert_allclose(np.asarray(env.observe(s)), packed.obs[2, 9], atol=1e-5)
+    np.testing.assert_allclose(float(swarm.rotation(s.positions, s.headings)), d.extras["rotation"][2, 9], atol=1e-5)
+    full = demos.swarm_summary(d)
+    assert printed["school_radius"] == pytest.approx(0.5 * full["school_radius"], rel=1e-3)
+    assert printed["nearest_distance"] == pytest.approx(0.5 * full["nearest_distance"], rel=1e-3)
+    assert packed.meta["scaled_from"]["scale"] == 0.5
+    bad = subprocess.run([sys.executable, "-m", "imarl_jax.demos", "scale", demo_file, "--scale", "0",
+                          "--out", str(tmp_path / "bad.npz")], capture_output=True, text=True)
+    assert bad.returncode == 2 and bad.stderr.strip().count("\n") == 0 and "--scale" in bad.stderr
