@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from imarl_jax import distributions
+from imarl_jax import distributions, replay
 
 
 @struct.dataclass
@@ -256,11 +256,10 @@ EPISODE_CHUNK = 4
 
 
 def over_episode_chunks(count: int, chunk: int, body: Callable, init):
-    """fori_loop of `body(start, c, carry)` over episode chunks [start, start + c) of `count`
-    episodes, c = min(chunk, count). The last chunk is shifted back to end at `count`: it
-    recomputes and rewrites entries an earlier chunk wrote, with the same values."""
-    c = max(1, min(chunk, count))
-    return jax.lax.fori_loop(0, -(-count // c), lambda i, carry: body(jnp.minimum(i * c, count - c), c, carry), init)
+    """`replay.over_row_chunks` over `count` episodes, `chunk` a trip, for `body(start, c, carry)`:
+    the shifted last chunk rewrites entries an earlier chunk wrote, with the same values."""
+    return replay.over_row_chunks(count, chunk, lambda start, c, index, fresh, carry: body(start, c, carry), init,
+                                  min_chunks=1)
 
 
 def episodes_log_q(step_log_prob: Callable, obs: jax.Array, action: jax.Array, length: jax.Array) -> jax.Array:
